@@ -263,3 +263,28 @@ def test_nicp_reuse_matches_direct_factorisation():
     assert a.steps == b.steps
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-7)
     assert a.n_factorizations < b.n_factorizations
+
+
+@pytest.mark.parametrize("with_island", [False, True])
+def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
+    """The landmarks-and-stiffness step is solved on the landmark vertices alone (Kron reduction);
+    it must give the full 4n x 4n solve's answer, and fall back to it when a piece has no landmark."""
+    src = grid_mesh(15, z=lambda x, y: 0.2 * np.sin(3 * x) * y)
+    v, f = src.vertices, src.faces
+    if with_island:  # a second sheet with no landmark on it: the reduced Laplacian is singular
+        v, f = np.r_[v, v + [2.0, 0.0, 0.0]], np.r_[f, f + len(src.vertices)]
+    rng = np.random.default_rng(4)
+    lmk = np.array([0, 14, 112, 112, 200, 224])  # a duplicate, as REALY's keypoint lists have
+    targets = v[lmk] + rng.normal(0, 0.05, (len(lmk), 3))
+    stages = [NicpStage(stiffness=150.0, distance_weight=0.0, landmark_weight=50.0,
+                        stiffness_diag=(2.0, 2.0, 3.0, 2.0), max_steps=1),
+              NicpStage(stiffness=20.0, landmark_weight=5.0, landmark_decay=0.9, epsilon=1e-4, max_steps=3)]
+    tgt = SurfaceTarget(v + [0.0, 0.0, 0.05], f)
+    fast = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets, solver=ReusingSolver(rtol=1e-12))
+    full = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets, reuse_factorization=False)
+    assert fast.steps == full.steps == 4
+    np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-8)
+    # the first stage alone moved the landmarks most of the way
+    one = nicp(v, f, tgt, stages[:1], landmark_indices=lmk, landmark_targets=targets)
+    assert np.linalg.norm(one.vertices[lmk] - targets, axis=1).mean() < 0.5 * np.linalg.norm(v[lmk] - targets, axis=1).mean()
+    assert (fast.n_factorizations == 1) != with_island  # the shortcut needs no 4n x 4n factor

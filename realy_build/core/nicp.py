@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .geometry import PointQuery, SurfaceQuery, incidence_matrix
-from .sparse_solve import ReusingSolver
+from .sparse_solve import ReusingSolver, _Factor
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,47 @@ def _data_block(h: np.ndarray, c: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(4 * n, 4 * n))
 
 
+def _landmark_only_solve(L: sp.csr_matrix, G2: tuple, alpha2: float, landmarks: np.ndarray, c: np.ndarray,
+                         h: np.ndarray, rhs_points: np.ndarray) -> np.ndarray | None:
+    """Exact solve of a step with no distance term (landmarks and stiffness only), or None.
+
+    Only the m landmark vertices carry data, so the free vertices F obey the stiffness rows
+    alone: ``L_FF X_F + L_FL X_L = 0`` for every row of X (G's scale cancels), i.e.
+    ``X_F = -Z X_L`` with ``Z = L_FF^-1 L_FL``. What is left is a dense (4m x 4m) system on the
+    landmark vertices with the Schur complement (Kron reduction) ``L_LL - L_LF Z``. One
+    factorisation of the n_F x n_F Laplacian block replaces the 4n x 4n one. None when L_FF is
+    singular (a connected piece without landmarks); the caller then takes the general path.
+    """
+    import scipy.linalg as sla
+
+    n = L.shape[0]
+    lm = np.unique(landmarks)
+    free = np.ones(n, dtype=bool)
+    free[lm] = False
+    fr = np.flatnonzero(free)
+    try:
+        Z = _Factor(L[fr][:, fr]).solve(L[fr][:, lm].toarray()) if fr.size else np.zeros((0, lm.size))
+    except ValueError:
+        return None
+    schur = L[lm][:, lm].toarray() - L[lm][:, fr] @ Z
+    m = lm.size
+    hl = h[lm]
+    A = alpha2 * np.kron(schur, np.diag(G2))
+    blocks = c[lm, None, None] * hl[:, :, None] * hl[:, None, :]
+    for a in range(4):
+        for b in range(4):
+            A[4 * np.arange(m) + a, 4 * np.arange(m) + b] += blocks[:, a, b]
+    B = (hl[:, :, None] * rhs_points[lm][:, None, :]).reshape(4 * m, 3)
+    try:
+        XL = sla.solve(A, B, assume_a="pos").reshape(m, 12)
+    except (np.linalg.LinAlgError, sla.LinAlgError):
+        return None
+    X = np.empty((n, 12))
+    X[lm] = XL
+    X[fr] = -Z @ XL
+    return X.reshape(4 * n, 3)
+
+
 def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: list[NicpStage], *,
          landmark_indices: np.ndarray | None = None, landmark_targets: np.ndarray | None = None,
          reject_factor: float = 2.0, reject_min_distance: float = 1.0, incremental: bool = True,
@@ -160,8 +201,12 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
             rhs = (h[:, :, None] * rhs_points[:, None, :]).reshape(4 * n, 3)
             if X_guess is None:
                 X_guess = identity.copy()
+            X = None
+            if stage.distance_weight == 0 and landmark_indices is not None and reuse_factorization:
+                X = _landmark_only_solve(L, G2, stage.stiffness ** 2, landmark_indices, c, h, rhs_points)
             try:
-                X = solver.solve(K, rhs, X_guess if reuse_factorization else None)
+                if X is None:
+                    X = solver.solve(K, rhs, X_guess if reuse_factorization else None)
             except ValueError:
                 # K is singular when a row of X is unconstrained (a planar region, a piece with no
                 # correspondence or landmark): a vanishing pull of every X_i towards the identity
