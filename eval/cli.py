@@ -100,8 +100,14 @@ def discover_predictions(folder: Path) -> list[tuple[str, Path]]:
 _STATE: dict = {}
 
 
-def _init_worker(args_dict: dict) -> None:
+def _init_worker(args_dict: dict, pooled: bool = False) -> None:
     _STATE.clear()
+    if pooled:
+        # One BLAS thread per worker process: with the default two, OpenBLAS's idle threads spin
+        # and take the other worker's core (BENCHMARKS.md: --workers 2 ran 18 % faster so).
+        from threadpoolctl import threadpool_limits
+
+        _STATE["blas_limit"] = threadpool_limits(limits=1)
     _STATE["args"] = args_dict
     _STATE["topology"] = load_topology(args_dict["template_topology"], args_dict["template_dir"],
                                        args_dict["template_mask"])
@@ -198,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
             records.append(rec)
             _progress(bar, rec)
     else:
-        with ProcessPoolExecutor(max_workers=args.workers, initializer=_init_worker, initargs=(args_dict,)) as pool:
+        with ProcessPoolExecutor(max_workers=args.workers, initializer=_init_worker, initargs=(args_dict, True)) as pool:
             futures = [pool.submit(evaluate_one, stem, str(path)) for stem, path in preds]
             for fut in futures:
                 rec = fut.result()
