@@ -125,6 +125,9 @@ Written under OUT:
   predictions/perturbed S_L plus a smooth ~1.5 mm error, each in a random frame
   predictions/mean      the template itself (a "mean face" method)
   eval_perturbed/, eval_mean/   realy-eval outputs: REALY_error.txt, results, plots, error maps
+  render/james/         the five REALY views of the sample scan (menpo3d's textured head "james",
+                        millimetres, image-up along -y): RGB, depth EXR, mask, cameras, lights,
+                        views.json and crop512/ (realy_build/render.py with render_configs/realy.toml)
 """
 
 #: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
@@ -141,7 +144,40 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="scan density: each template edge split into D (default: 2 for HIFI3D, 1 for the "
                         "denser menpo3d template)")
     p.add_argument("--workers", type=int, default=2, help="subjects evaluated in parallel (default: %(default)s)")
+    p.add_argument("--render-config", default="realy", metavar="PRESET",
+                   help="render preset or TOML for the sample scan's views (default: %(default)s)")
+    p.add_argument("--render-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a render config key, e.g. --render-set cycles.samples=8 (repeatable)")
+    p.add_argument("--no-render", action="store_true", help="skip rendering the sample scan")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _render_sample(args: argparse.Namespace, out: Path) -> int:
+    """Render the five views of menpo3d's textured head scan, in this process (bpy wheel) or,
+    without the wheel, with a ``blender`` binary."""
+    import importlib.util
+    import shutil
+    import subprocess
+
+    from .data import menpo3d_data_dir
+
+    scan = menpo3d_data_dir() / "james.obj"
+    sets = ["camera.up=[0.0,-1.0,0.0]", *args.render_set]  # james's image-up is -y
+    print(f"\n== rendering the sample scan {scan.name} ({args.render_config} preset)", flush=True)
+    if importlib.util.find_spec("bpy") is not None:
+        from .render import main as render_main
+
+        return render_main(["--mesh", str(scan), "--config", args.render_config, "--out", str(out),
+                            "--seed", str(args.seed), *sum((["--set", x] for x in sets), [])]
+                           + (["--quiet"] if args.quiet else []))
+    blender = shutil.which("blender")
+    if blender is None:
+        print("demo: no bpy module and no blender binary: skipping the rendering (pip install bpy==5.0.1)")
+        return 0
+    cmd = [blender, "-b", "--factory-startup", "-P", str(Path(__file__).with_name("render.py")), "--",
+           "--mesh", str(scan), "--config", args.render_config, "--out", str(out), "--seed", str(args.seed),
+           *sum((["--set", x] for x in sets), [])]
+    return subprocess.run(cmd, stdout=subprocess.DEVNULL).returncode
 
 
 def _write_topology(mesh, keypoint_def, folder: Path, name: str) -> tuple[Path, Path]:
@@ -196,9 +232,12 @@ def run_demo(args: argparse.Namespace) -> int:
                      "--template_topology", str(topo_obj), "--scale_path", str(bench / "metrical_scale.txt"),
                      "--save", str(out / f"eval_{kind}"), "--workers", str(args.workers)]
         codes[kind] = eval_main(eval_args + (["--quiet"] if args.quiet else []))
+    if not args.no_render:
+        codes["render"] = _render_sample(args, out / "render" / "james")
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs under {out}: "
           f"eval_perturbed/ and eval_mean/ (REALY_error.txt, results.json/.csv, summary.txt, "
-          f"per_region_errors.png, error_histogram.png, error_maps/), benchmark/template_masks.png")
+          f"per_region_errors.png, error_histogram.png, error_maps/), benchmark/template_masks.png"
+          + ("" if args.no_render else ", render/james/ (views.json, view_NN_*.png/.exr/.json, crop512/)"))
     return max(codes.values())
 
 
@@ -210,7 +249,7 @@ Run = Callable[[argparse.Namespace], int]
 #: subcommand -> (add_arguments, run, one-line help, description shown by ``COMMAND --help``)
 SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "synth": (add_synth_arguments, run_synth, "make a synthetic benchmark with exact ground truth", SYNTH_DESCRIPTION),
-    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth + evaluation", DEMO_DESCRIPTION),
+    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth + evaluation + rendering", DEMO_DESCRIPTION),
 }
 
 

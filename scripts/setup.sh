@@ -17,3 +17,16 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install --quiet -e '.[all]'
   echo "$want" > "$stamp"
 fi
+# A real Blender binary for `blender -b -P realy_build/render.py` (the tests compare it with the bpy
+# wheel): Debian's package when none is on PATH and apt-get can be used. REALY_NO_SYSTEM_BLENDER=1 skips.
+if ! command -v blender >/dev/null 2>&1 && [ "${REALY_NO_SYSTEM_BLENDER:-0}" != 1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing Debian's blender and python3-numpy (for blender -b -P)" >&2
+    if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+          blender python3-numpy >/dev/null; }; then
+      echo "setup: warning: could not install Debian's blender; the Blender-binary tests will be skipped" >&2
+    fi
+  else
+    echo "setup: note: no blender binary on PATH; the Blender-binary tests will be skipped" >&2
+  fi
+fi

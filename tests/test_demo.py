@@ -38,7 +38,7 @@ def test_demo_with_the_hifi3d_template(tmp_path, capsys):
 
     out = tmp_path / "demo"
     assert main(["demo", "--realy-data", str(ANCHORS / "realy_data"), "--out", str(out), "-n", "2",
-                 "--density", "1", "--workers", "1", "--quiet"]) == 0
+                 "--density", "1", "--workers", "1", "--quiet", "--no-render"]) == 0
     printed = capsys.readouterr().out
     assert "REALY evaluation (realy protocol): 2 evaluated, 0 failed" in printed
     means = _check_outputs(out, 2)
@@ -55,8 +55,15 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("REALY_MENPO3D_DATA", str(data))  # the same files the demo fetches from PyPI
     monkeypatch.delenv("REALY_DATA", raising=False)
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "-n", "1", "--workers", "1", "--quiet"]) == 0
+    pytest.importorskip("bpy")
+    fast = ["cycles.samples=2", "cycles.denoise=false", "image.width=256", "image.height=256", "camera.fx=625.0",
+            "camera.fy=625.0", "camera.cx=128.0", "camera.cy=128.0", "output.crop_size=128"]
+    assert main(["demo", "--out", str(out), "-n", "1", "--workers", "1", "--quiet",
+                 *sum((["--render-set", x] for x in fast), [])]) == 0
     assert "template menpo3d" in capsys.readouterr().out
+    views = json.loads((out / "render" / "james" / "views.json").read_text())["views"]
+    assert [v["kind"] for v in views] == ["frontal"] + ["random"] * 4
+    assert all((out / "render" / "james" / v["rgb"]).is_file() for v in views)
     _check_outputs(out, 1)
     # the demo's topology files: the template as OBJ with a 68-row barycentric file
     rows = json.loads((out / "topology" / "menpo3d_template.txt").read_text())
