@@ -368,3 +368,32 @@ def test_bad_input_one_line_and_no_partial_output(bpy_mod, james_dir, james, tmp
     assert len(lines) == 1 and needle in lines[0], err
     assert not out.exists()
     assert not (out.parent.exists() and any(out.parent.iterdir()))
+
+
+@pytest.mark.slow
+def test_vertex_colours_and_plain_meshes(bpy_mod, james_dir, james, tmp_path):
+    """A PLY with vertex colours is rendered with them; a mesh with neither texture nor colours
+    gets the plain skin material and a warning."""
+    from realy_build.core.mesh_io import write_ply
+    from realy_build.render import render_subject
+
+    cfg = load_config("realy", FAST + SMALL + ["views.random=0", "output.crop_size=0"])
+    colours = np.where((james.vertices[:, 0] > np.median(james.vertices[:, 0]))[:, None],
+                       [[230, 25, 25]], [[25, 25, 230]]).astype(np.uint8)
+    write_ply(tmp_path / "half.ply", james, vertex_colors_u8=colours)
+    plain = james.copy()
+    plain.uv = plain.face_uv = plain.mtllib = None
+    write_obj(tmp_path / "plain.obj", plain)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        render_subject(tmp_path / "half.ply", tmp_path / "half", cfg, 0, quiet=True)
+        render_subject(tmp_path / "plain.obj", tmp_path / "plain", cfg, 0, quiet=True)
+    assert "plain.obj" not in err.getvalue() and "subject plain: no texture or vertex colours" in err.getvalue()
+    assert "subject half:" not in err.getvalue()
+    rgb = png.read_png(tmp_path / "half" / "view_00_rgb.png").astype(float)
+    mask = png.read_png(tmp_path / "half" / "view_00_mask.png") > 0
+    red, blue = rgb[..., 0] > 2 * rgb[..., 2], rgb[..., 2] > 2 * rgb[..., 0]
+    assert (red & mask).sum() > 0.3 * mask.sum() and (blue & mask).sum() > 0.3 * mask.sum()
+    skin = png.read_png(tmp_path / "plain" / "view_00_rgb.png").astype(float)[mask]
+    r, g, b = skin.mean(axis=0)
+    assert r > 1.05 * g > 1.05 * b and (skin[:, 0] >= skin[:, 2]).mean() > 0.99  # skin-like, uniform
