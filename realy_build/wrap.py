@@ -1,0 +1,258 @@
+"""Wrap the template onto an aligned scan: S_L, the scan in the template's topology.
+
+The paper (supplementary, "Retopologizing the Aligned Scans"): the template's facial region is
+deformed onto the aligned scan S_H by non-rigid ICP with a smoothness and a landmark term, then
+spikes from noisy scan areas are removed by Laplacian editing. Here:
+
+1. **NICP** (:func:`realy_build.core.nicp.nicp`, Amberg's per-vertex affine form, the schedule
+   :data:`WRAP_STAGES` as data) on a copy normalised to unit size, so the stiffness values do not
+   depend on the scan's units. Only template vertices of the facial region get data terms; the
+   rest of the head follows through the stiffness. A correspondence (template vertex -> closest
+   point on the scan) is dropped when it is farther than ``reject_distance_mm``, when the normals
+   disagree by more than ``reject_normal_deg``, or when the closest point lies on a scan triangle
+   that touches the scan's boundary (holes and the scan's rim would otherwise pull the template
+   over the edge). Template keypoints are pulled to the scan's landmarks, with a decaying weight.
+2. **Spike removal** (:func:`remove_spikes`): a vertex is a spike when its Laplacian coordinate
+   (offset from the mean of its neighbours) differs from the template's by more than
+   ``spike_threshold`` mean edge lengths; spikes and ``spike_rings`` rings around them are
+   re-solved by Laplacian editing (their Laplacian coordinates set to the template's, every
+   other vertex fixed). The report says how many vertices moved.
+3. **Wrap error** (supplementary, "Quality of REALY"): distances from the scan's vertices in the
+   facial region (those whose closest point on S_L lies on a facial-region face) to S_L, in mm.
+   ``wrap_error_mm`` is their mean (the paper's benchmark: 0.047-0.108 mm, mean 0.070 mm; it
+   rejects subjects above 0.2 mm); the report also gives the RMS, median and 95th percentile.
+   Subjects above ``flag_threshold_mm`` are flagged.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from .core.errors import InputError
+from .core.geometry import SurfaceQuery, boundary_vertices, vertex_adjacency, vertex_normals
+from .core.mesh_io import Mesh
+from .core.nicp import NicpStage, nicp
+from .core.sparse_solve import solve_spd
+
+# Stiffness from stiff to supple (Amberg et al.: alpha from large to small, landmark weight with
+# it). Values for a mesh normalised to unit bounding-box diagonal.
+WRAP_STAGES: tuple[NicpStage, ...] = tuple(
+    NicpStage(stiffness=a, landmark_weight=b, epsilon=e, max_steps=m)
+    for a, b, e, m in ((100.0, 10.0, 1e-3, 4), (50.0, 5.0, 1e-3, 4), (20.0, 2.0, 1e-3, 4), (10.0, 1.0, 1e-3, 4),
+                       (5.0, 0.5, 1e-3, 4), (2.0, 0.2, 1e-3, 4), (1.0, 0.0, 1e-3, 4), (0.5, 0.0, 1e-3, 4)))
+
+
+@dataclass(frozen=True)
+class WrapOptions:
+    stages: tuple[NicpStage, ...] = WRAP_STAGES
+    mm_per_unit: float = 1.0  # millimetres per scan unit (REALY's metrical scale for normalised scans)
+    reject_distance_mm: float = 10.0
+    reject_normal_deg: float = 60.0
+    reject_boundary: bool = True
+    spike_threshold: float = 0.5  # Laplacian deviation from the template, in mean edge lengths
+    spike_rings: int = 2
+    flag_threshold_mm: float = 0.2
+
+
+@dataclass
+class WrapResult:
+    retopo: Mesh
+    report: dict = field(default_factory=dict)
+
+
+def _landmark_vertices(template: Mesh, keypoint_def, keypoints: np.ndarray) -> np.ndarray:
+    """A template vertex per keypoint: the corner with the largest barycentric weight, or the
+    nearest vertex for point keypoints."""
+    if keypoint_def is not None and hasattr(keypoint_def, "triangles"):
+        corners = template.faces[keypoint_def.triangles]
+        w = np.c_[keypoint_def.weights[:, 0], keypoint_def.weights[:, 1],
+                  1 - keypoint_def.weights[:, 0] - keypoint_def.weights[:, 1]]
+        return corners[np.arange(len(corners)), np.argmax(w, axis=1)]
+    from scipy.spatial import cKDTree
+
+    return cKDTree(template.vertices).query(keypoints)[1].astype(np.int64)
+
+
+def check_landmarks(scan_landmarks: np.ndarray, n_template: int, path, subject, warn) -> np.ndarray:
+    """Rows kept (boolean); NaN rows are dropped with a warning, a count mismatch is an error."""
+    lm = np.asarray(scan_landmarks, dtype=np.float64)
+    if lm.ndim != 2 or lm.shape[1] != 3:
+        raise InputError(f"scan landmarks must be rows of x y z, got shape {lm.shape}", path, subject)
+    if lm.shape[0] != n_template:
+        raise InputError(f"{lm.shape[0]} scan landmarks but the template has {n_template} keypoints (same order "
+                         "expected)", path, subject)
+    ok = np.isfinite(lm).all(axis=1)
+    if (~ok).any():
+        bad = np.flatnonzero(~ok)
+        if ok.sum() < 7:
+            raise InputError(f"only {int(ok.sum())} finite scan landmarks (at least 7 needed)", path, subject)
+        warn(f"{bad.size} scan landmark(s) missing or NaN (rows {bad.tolist()[:10]}): wrapping without them")
+    return ok
+
+
+def _laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """Uniform graph Laplacian I - D^-1 A (rows: vertex minus the mean of its neighbours)."""
+    A = vertex_adjacency(faces, n).astype(np.float64)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    return (sp.eye(n) - sp.diags(1.0 / np.maximum(deg, 1)) @ A).tocsr()
+
+
+def remove_spikes(vertices: np.ndarray, faces: np.ndarray, reference: np.ndarray, threshold: float,
+                  rings: int = 2, candidates: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Laplacian spike removal: vertices whose Laplacian coordinate departs from ``reference``'s
+    (the template) by more than ``threshold`` mean edge lengths, grown by ``rings``, are re-solved
+    with their Laplacian coordinates set to the reference's and all other vertices fixed.
+    ``candidates`` (boolean) limits where spikes are looked for."""
+    n = vertices.shape[0]
+    L = _laplacian(faces, n)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edge_len = float(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1).mean())
+    delta_ref = L @ reference
+    dev = np.linalg.norm(L @ vertices - delta_ref, axis=1) / edge_len
+    spikes = dev > threshold
+    if candidates is not None:
+        spikes &= candidates
+    info = {"spikes": int(spikes.sum()), "threshold_edge_lengths": threshold, "max_deviation_edge_lengths":
+            float(dev.max(initial=0.0)), "moved": 0, "max_move": 0.0}
+    if not spikes.any():
+        return vertices.copy(), info
+    A = vertex_adjacency(faces, n)
+    free = spikes.copy()
+    for _ in range(rings):
+        free = free | (A @ free.astype(np.float64) > 0)
+    fi, fx = np.flatnonzero(free), np.flatnonzero(~free)
+    # minimise || L x - delta_ref ||^2 over the free vertices (the fixed ones known)
+    Lf, Lx = L[:, fi], L[:, fx]
+    rhs = Lf.T @ (delta_ref - Lx @ vertices[fx])
+    out = vertices.copy()
+    out[fi] = solve_spd((Lf.T @ Lf).tocsr() + 1e-12 * sp.eye(fi.size), rhs)
+    move = np.linalg.norm(out - vertices, axis=1)
+    info.update(moved=int((move > 1e-9 * edge_len).sum()), max_move=float(move.max()), region_vertices=int(fi.size))
+    return out, info
+
+
+class _ScanTarget:
+    """Closest points on the scan, remembering the triangles for the normal and boundary tests."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.query = SurfaceQuery(vertices, faces)
+        fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+        self.face_normals = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        self.boundary_face = boundary_vertices(faces, vertices.shape[0])[faces].any(axis=1)
+        self.last = None
+
+    def match(self, x: np.ndarray):
+        self.last = self.query.closest(x)
+        return self.last.points, self.last.distances
+
+
+def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: float) -> dict:
+    """Scan-to-S_L point-to-surface distances over the facial region, in mm."""
+    cp = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
+    inside = facial_faces[cp.faces]
+    d = cp.distances[inside] * mm_per_unit
+    if d.size == 0:
+        return {"wrap_error_mm": float("nan"), "n_scan_vertices": 0}
+    return {"wrap_error_mm": float(d.mean()), "rms_mm": float(np.sqrt((d ** 2).mean())),
+            "median_mm": float(np.median(d)), "p95_mm": float(np.quantile(d, 0.95)), "max_mm": float(d.max()),
+            "n_scan_vertices": int(d.size)}
+
+
+def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: np.ndarray,
+         scan_landmarks: np.ndarray, facial_faces: np.ndarray, options: WrapOptions = WrapOptions(), *,
+         subject: str | None = None, landmarks_path=None, warn=None) -> WrapResult:
+    """Deform ``template`` onto ``scan`` (both in the aligned frame); ``facial_faces`` (boolean
+    over the template's faces) is the region fitted to the scan."""
+    warn = warn or (lambda msg: print(f"realy-build wrap: warning: subject {subject}: {msg}", file=sys.stderr))
+    t0 = time.perf_counter()
+    if not np.isfinite(scan.vertices).all():
+        raise InputError("non-finite scan vertices", scan.path, subject)
+    if scan.n_faces == 0:
+        raise InputError("the scan has no faces", scan.path, subject)
+    ok = check_landmarks(scan_landmarks, len(template_keypoints), landmarks_path, subject, warn)
+    n_comp = _components(scan)
+    if n_comp > 1:
+        warn(f"the scan has {n_comp} connected pieces: all are used as the target")
+    facial_v = np.zeros(template.n_vertices, dtype=bool)
+    facial_v[template.faces[facial_faces].ravel()] = True
+
+    # normalise: unit bounding-box diagonal, centred on the template
+    lo, hi = template.vertices.min(axis=0), template.vertices.max(axis=0)
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    tv = (template.vertices - centre) / size
+    sv = (scan.vertices - centre) / size
+    lm = (np.asarray(scan_landmarks, dtype=np.float64)[ok] - centre) / size
+    lmk_vertices = _landmark_vertices(template, template_keypoint_def, template_keypoints)[ok]
+
+    target = _ScanTarget(sv, scan.faces)
+    flipped = _orientation_check(tv, template.faces, lmk_vertices, target, lm)
+    if flipped:
+        warn("the scan's triangles face inwards (flipped normals): the normal test uses them reversed")
+        target.face_normals = -target.face_normals
+    cos_max = np.cos(np.radians(options.reject_normal_deg))
+    reject_units = options.reject_distance_mm / options.mm_per_unit / size
+    counts, residuals = [], []
+
+    def keep(cur, matched, dist):
+        cp = target.last
+        vn = vertex_normals(cur, template.faces)
+        good = facial_v & (dist < reject_units)
+        good &= np.einsum("ij,ij->i", vn, target.face_normals[cp.faces]) > cos_max
+        if options.reject_boundary:
+            good &= ~target.boundary_face[cp.faces]
+        counts.append(int(good.sum()))
+        residuals.append(float(dist[good].mean() * size * options.mm_per_unit) if good.any() else float("nan"))
+        return good
+
+    res = nicp(tv, template.faces, target, list(options.stages), landmark_indices=lmk_vertices, landmark_targets=lm,
+               reject_factor=np.inf, reject_min_distance=np.inf, incremental=False, correspondence_filter=keep)
+    fitted = res.vertices * size + centre
+    cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
+                                    options.spike_rings)
+    retopo = template.copy(cleaned)
+    err = wrap_error(scan, retopo, facial_faces, options.mm_per_unit)
+    lmk_err = np.linalg.norm(cleaned[lmk_vertices] - np.asarray(scan_landmarks)[ok], axis=1) * options.mm_per_unit
+    report = {
+        "subject": subject, **err,
+        "flagged": bool(not np.isfinite(err["wrap_error_mm"]) or err["wrap_error_mm"] > options.flag_threshold_mm),
+        "flag_threshold_mm": options.flag_threshold_mm,
+        "landmark_error_mm": {"mean": float(lmk_err.mean()), "max": float(lmk_err.max()), "n": int(ok.sum())},
+        "nicp": {"steps": res.steps, "factorizations": res.n_factorizations, "cg_iterations": res.n_cg_iterations,
+                 "mean_residual_per_step_mm": residuals,
+                 "correspondences_per_step": counts, "stages": [asdict(s) for s in options.stages]},
+        "spike_removal": spikes, "flipped_scan_normals": bool(flipped), "scan_components": n_comp,
+        "facial_template_vertices": int(facial_v.sum()), "mm_per_unit": options.mm_per_unit,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    return WrapResult(retopo, report)
+
+
+def _components(mesh: Mesh) -> int:
+    from .core.geometry import connected_components
+
+    used = np.zeros(mesh.n_vertices, dtype=bool)
+    used[mesh.faces.ravel()] = True
+    n, labels = connected_components(mesh.faces, mesh.n_vertices)
+    return int(np.unique(labels[used]).size)
+
+
+def _orientation_check(tv, tf, lmk_vertices, target: _ScanTarget, lm) -> bool:
+    """True when the scan's face normals point opposite to the template's near the landmarks."""
+    vn = vertex_normals(tv, tf)[lmk_vertices]
+    cp = target.query.closest(lm)
+    return float(np.einsum("ij,ij->i", vn, target.face_normals[cp.faces]).mean()) < 0
+
+
+def write_wrap_outputs(result: WrapResult, out_dir: Path) -> None:
+    from .core.mesh_io import write_obj, write_text_atomic
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_obj(out_dir / "retopo.obj", result.retopo, precision=8)
+    write_text_atomic(out_dir / "wrap_report.json", json.dumps(result.report, indent=1) + "\n")
