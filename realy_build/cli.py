@@ -108,6 +108,134 @@ def run_synth(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# -------------------------------------------------------------------------------------- wrap
+
+WRAP_DESCRIPTION = """\
+Wrap the template onto an aligned scan (S_H) to get S_L: the scan in the template's topology,
+with the template's vertex order and UVs (realy_build/wrap.py). Landmark-guided non-rigid ICP
+(Amberg; the stiffness schedule as data in wrap.WRAP_STAGES) fits the template's facial region
+to the scan, rejecting correspondences that are far, whose normals disagree, or that land on the
+scan's boundary; the rest of the head follows smoothly. Laplacian editing then removes spikes.
+
+Scan landmarks: one 'x y z' row per template keypoint, in the template keypoints' order (.txt,
+.npy, or an OBJ of 'v' rows such as REALY_HIFI3D_keypoints/<id>.obj); NaN rows are left out
+with a warning. Units: --mm-per-unit converts scan units to mm (REALY's metrical scale for
+normalised scans; 1 for scans in mm).
+
+Written in OUT: retopo.obj and wrap_report.json (wrap_error_mm = mean scan-to-S_L distance over
+the facial region, also RMS/median/p95; landmark error; per-step residuals; spikes removed;
+'flagged' when the wrap error exceeds --flag-threshold-mm). Exit code 3 when flagged.
+"""
+
+
+def _add_template_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--template", default="hifi3d",
+                   help="'hifi3d' (needs --realy-data), 'menpo3d' or a template OBJ/PLY (default: %(default)s)")
+    p.add_argument("--template-keypoints", type=Path, metavar="FILE",
+                   help="the template's keypoints: REALY barycentric JSON or vertex indices (default: its own)")
+    p.add_argument("--realy-data", type=Path, metavar="DIR", help="REALY's public data/ folder, for 'hifi3d'")
+    p.add_argument("--template-masks", type=Path, metavar="DIR",
+                   help="the template's region masks (default: generated from its keypoints)")
+
+
+def add_wrap_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scan", type=Path, required=True, help="the aligned scan S_H (OBJ or PLY)")
+    _add_template_arguments(p)
+    p.add_argument("--scan-landmarks", type=Path, required=True, metavar="FILE",
+                   help="3D landmarks on the scan, one 'x y z' row per template keypoint")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--subject", default=None, help="subject id for messages and the report (default: scan stem)")
+    p.add_argument("--mm-per-unit", type=float, default=1.0, metavar="X",
+                   help="millimetres per scan unit (default: %(default)s)")
+    p.add_argument("--flag-threshold-mm", type=float, default=0.2, metavar="X",
+                   help="flag subjects whose wrap error exceeds this (default: %(default)s, the paper's cut)")
+    p.add_argument("--face-margin-mm", type=float, default=12.0, metavar="X",
+                   help="the fitted facial region: the four regions plus this margin (default: %(default)s)")
+
+
+def _facial_faces(inputs, margin_mm: float):
+    import numpy as np
+
+    from .synth import face_part, mm_per_unit_from_keypoints
+
+    mpu = inputs.units_mm or mm_per_unit_from_keypoints(inputs.keypoints)
+    out = np.zeros(inputs.mesh.n_faces, dtype=bool)
+    out[face_part(inputs.mesh, inputs.masks, margin_mm / mpu)] = True
+    return out
+
+
+def run_wrap(args: argparse.Namespace) -> int:
+    from .core.keypoints import read_points
+    from .data import read_mesh
+    from .synth import load_synth_inputs
+    from .wrap import WrapOptions, wrap, write_wrap_outputs
+
+    subject = args.subject or Path(args.scan).stem
+    inputs = load_synth_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
+    scan = read_mesh(args.scan, subject)
+    landmarks = read_points(args.scan_landmarks, subject)
+    options = WrapOptions(mm_per_unit=args.mm_per_unit, flag_threshold_mm=args.flag_threshold_mm)
+    result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, landmarks,
+                  _facial_faces(inputs, args.face_margin_mm), options, subject=subject,
+                  landmarks_path=args.scan_landmarks)
+    result.report["template"] = inputs.name
+    result.report["facial_region"] = ("template masks from " + str(args.template_masks) if args.template_masks
+                                      else "generated automatically from the template's keypoints "
+                                           "(realy_build.template_masks)")
+    write_wrap_outputs(result, Path(args.out))
+    r = result.report
+    print(f"wrap {subject}: wrap error {r['wrap_error_mm']:.4f} mm (median {r['median_mm']:.4f}, p95 "
+          f"{r['p95_mm']:.4f}) over {r['n_scan_vertices']} scan vertices; landmarks {r['landmark_error_mm']['mean']:.2f} mm;"
+          f" {r['spike_removal']['spikes']} spike(s), {r['spike_removal']['moved']} vertices moved; {r['seconds']:.1f} s"
+          + ("; FLAGGED" if r["flagged"] else "") + f" -> {args.out}")
+    return 3 if r["flagged"] else EXIT_OK
+
+
+# ------------------------------------------------------------------------------------- masks
+
+MASKS_DESCRIPTION = """\
+Carry the template's region masks and keypoints from S_L (retopo.obj, template topology) to the
+scan S_H and write the official REALY layout for one subject under ROOT (realy_build/masks.py,
+the paper's five steps: closest scan triangles of S_L's region plus one ring; scan vertices
+whose closest S_L point lies in the region; minus the cavity pseudo-faces; a disk of radius
+0.7 x (outer-eye distance + nose length) at the nose tip; the largest connected piece):
+  REALY_HIFI3D_keypoints/<id>.obj                 the template keypoints, on the scan
+  REALY_scan_region/<id>/{nose,mouth,forehead,cheek}.obj
+  REALY_scan_region/<id>/<region>_vertices.txt, <region>_faces.txt   0-based scan indices
+  REALY_scan_region/<id>/transfer.json            vertex counts after each step
+"""
+
+
+def add_masks_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scan", type=Path, required=True, help="the aligned scan S_H")
+    p.add_argument("--retopo", type=Path, required=True, help="S_L from the wrap stage (template topology)")
+    _add_template_arguments(p)
+    p.add_argument("--subject", required=True, help="subject id (names the output files)")
+    p.add_argument("--out", type=Path, required=True, metavar="ROOT", help="benchmark root folder")
+
+
+def run_masks(args: argparse.Namespace) -> int:
+    from .data import read_mesh
+    from .masks import transfer, write_subject
+    from .synth import load_synth_inputs
+
+    inputs = load_synth_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
+    scan = read_mesh(args.scan, args.subject)
+    retopo = read_mesh(args.retopo, args.subject)
+    if retopo.n_vertices != inputs.mesh.n_vertices or retopo.n_faces != inputs.mesh.n_faces:
+        from .core.errors import InputError as _E
+
+        raise _E(f"S_L has {retopo.n_vertices} vertices / {retopo.n_faces} faces, the template "
+                 f"{inputs.mesh.n_vertices} / {inputs.mesh.n_faces}: not the template's topology", args.retopo,
+                 args.subject)
+    result = transfer(scan, retopo, inputs.masks, inputs.keypoint_def.evaluate(retopo.vertices, retopo.faces),
+                      args.subject)
+    write_subject(Path(args.out), args.subject, scan, result)
+    counts = ", ".join(f"{r} {v.size}" for r, v in result.region_vertices.items())
+    print(f"masks {args.subject}: {counts} scan vertices -> {args.out}")
+    return EXIT_OK
+
+
 # -------------------------------------------------------------------------------------- demo
 
 DEMO_DESCRIPTION = """\
@@ -249,6 +377,9 @@ Run = Callable[[argparse.Namespace], int]
 #: subcommand -> (add_arguments, run, one-line help, description shown by ``COMMAND --help``)
 SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "synth": (add_synth_arguments, run_synth, "make a synthetic benchmark with exact ground truth", SYNTH_DESCRIPTION),
+    "wrap": (add_wrap_arguments, run_wrap, "wrap the template onto an aligned scan (S_L)", WRAP_DESCRIPTION),
+    "masks": (add_masks_arguments, run_masks, "carry region masks and keypoints from S_L to the scan",
+              MASKS_DESCRIPTION),
     "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth + evaluation + rendering", DEMO_DESCRIPTION),
 }
 

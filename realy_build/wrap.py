@@ -18,7 +18,8 @@ spikes from noisy scan areas are removed by Laplacian editing. Here:
    re-solved by Laplacian editing (their Laplacian coordinates set to the template's, every
    other vertex fixed). The report says how many vertices moved.
 3. **Wrap error** (supplementary, "Quality of REALY"): distances from the scan's vertices in the
-   facial region (those whose closest point on S_L lies on a facial-region face) to S_L, in mm.
+   facial region (those whose closest point on S_L lies on a facial-region face, two rings or
+   more inside its border) to S_L, in mm.
    ``wrap_error_mm`` is their mean (the paper's benchmark: 0.047-0.108 mm, mean 0.070 mm; it
    rejects subjects above 0.2 mm); the report also gives the RMS, median and 95th percentile.
    Subjects above ``flag_threshold_mm`` are flagged.
@@ -153,16 +154,33 @@ class _ScanTarget:
         return self.last.points, self.last.distances
 
 
-def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: float) -> dict:
-    """Scan-to-S_L point-to-surface distances over the facial region, in mm."""
+def _eroded(faces: np.ndarray, face_mask: np.ndarray, n_vertices: int, rings: int) -> np.ndarray:
+    """``face_mask`` without the faces within ``rings`` vertex rings of its border."""
+    inside = np.zeros(n_vertices, dtype=bool)
+    inside[faces[face_mask].ravel()] = True
+    outside = ~inside
+    outside[faces[face_mask][boundary_vertices(faces[face_mask], n_vertices)[faces[face_mask]].any(axis=1)].ravel()] = True
+    A = vertex_adjacency(faces, n_vertices)
+    for _ in range(rings - 1):
+        outside = outside | (A @ outside.astype(np.float64) > 0)
+    return face_mask & ~outside[faces].any(axis=1)
+
+
+def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: float, border_rings: int = 2) -> dict:
+    """Scan-to-S_L point-to-surface distances over the facial region, in mm.
+
+    Counted are the scan vertices whose closest point on S_L lies on a facial face at least
+    ``border_rings`` rings inside the region's border: a scan point beyond the border (neck,
+    hair, ears) projects onto the border and would measure the scan's extent, not the wrap."""
+    inner = _eroded(retopo.faces, facial_faces, retopo.n_vertices, border_rings)
     cp = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
-    inside = facial_faces[cp.faces]
+    inside = inner[cp.faces]
     d = cp.distances[inside] * mm_per_unit
     if d.size == 0:
         return {"wrap_error_mm": float("nan"), "n_scan_vertices": 0}
     return {"wrap_error_mm": float(d.mean()), "rms_mm": float(np.sqrt((d ** 2).mean())),
             "median_mm": float(np.median(d)), "p95_mm": float(np.quantile(d, 0.95)), "max_mm": float(d.max()),
-            "n_scan_vertices": int(d.size)}
+            "n_scan_vertices": int(d.size), "border_rings_excluded": border_rings}
 
 
 def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: np.ndarray,
@@ -256,3 +274,53 @@ def write_wrap_outputs(result: WrapResult, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_obj(out_dir / "retopo.obj", result.retopo, precision=8)
     write_text_atomic(out_dir / "wrap_report.json", json.dumps(result.report, indent=1) + "\n")
+
+
+def plot_wrap_heatmap(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, keypoints: np.ndarray, mm_per_unit: float,
+                      png_path: str | Path, title: str = "", vmax_mm: float = 0.5) -> Path:
+    """Frontal view of the scan coloured by its distance to S_L (mm), faces outside the measured
+    facial region in grey, S_L's keypoints as dots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from .core.mesh_io import atomic_path
+    from .template_masks import face_frame
+
+    frame = face_frame(keypoints)
+    inner = _eroded(retopo.faces, facial_faces, retopo.n_vertices, 2)
+    cp = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
+    d = cp.distances * mm_per_unit
+    measured = inner[cp.faces]
+    vc = frame.to_canonical(scan.vertices)
+    tri = vc[scan.faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    front = fn[:, 2] > 0
+    order = np.argsort(tri[:, :, 2].mean(axis=1))  # painter's order: far faces first
+    order = order[front[order]]
+    fd = d[scan.faces[order]].mean(axis=1)
+    cmap = plt.get_cmap("inferno")
+    colours = cmap(np.clip(fd / vmax_mm, 0, 1))
+    colours[~measured[scan.faces[order]].all(axis=1)] = (0.75, 0.75, 0.75, 1.0)
+    fig, ax = plt.subplots(figsize=(6, 6.6), dpi=110)
+    ax.add_collection(PolyCollection(tri[order][:, :, :2], facecolors=colours, edgecolors="none"))
+    kc = frame.to_canonical(keypoints)
+    ax.plot(kc[:, 0], kc[:, 1], ".", color="#38e", ms=3)
+    ax.set_xlim(vc[:, 0].min(), vc[:, 0].max())
+    ax.set_ylim(vc[:, 1].min(), vc[:, 1].max())
+    ax.set_aspect("equal")
+    ax.axis("off")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, vmax_mm))
+    fig.colorbar(sm, ax=ax, fraction=0.04, pad=0.02, label="scan to S_L distance (mm)")
+    dm = d[measured]
+    ax.set_title(f"{title}wrap error {dm.mean():.3f} mm (median {np.median(dm):.3f}, p95 {np.quantile(dm, 0.95):.3f})"
+                 if dm.size else title, fontsize=9)
+    fig.tight_layout()
+    png_path = Path(png_path)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(png_path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return png_path
