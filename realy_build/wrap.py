@@ -42,12 +42,15 @@ from .core.mesh_io import Mesh
 from .core.nicp import NicpStage, nicp
 from .core.sparse_solve import solve_spd
 
-# Stiffness from stiff to supple (Amberg et al.: alpha from large to small, landmark weight with
-# it). Values for a mesh normalised to unit bounding-box diagonal.
+# Stiffness from stiff to supple (Amberg et al.: alpha from large to small), for a mesh normalised to
+# unit bounding-box diagonal. The landmark weight stays at 10 throughout: the distance term only
+# pulls along the normal, so between landmarks the template may slide along the scan; on the
+# synthetic subjects (tests/test_wrap.py) a landmark weight decaying to 0 left 0.45-0.67 mm of
+# such sliding with exact landmarks, a constant 10 left 0.25-0.33 mm (and 0.42-0.49 mm with 1 mm
+# landmark noise, still less than the decaying weight's).
 WRAP_STAGES: tuple[NicpStage, ...] = tuple(
-    NicpStage(stiffness=a, landmark_weight=b, epsilon=e, max_steps=m)
-    for a, b, e, m in ((100.0, 10.0, 1e-3, 4), (50.0, 5.0, 1e-3, 4), (20.0, 2.0, 1e-3, 4), (10.0, 1.0, 1e-3, 4),
-                       (5.0, 0.5, 1e-3, 4), (2.0, 0.2, 1e-3, 4), (1.0, 0.0, 1e-3, 4), (0.5, 0.0, 1e-3, 4)))
+    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-3, max_steps=4)
+    for a in (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5))
 
 
 @dataclass(frozen=True)
@@ -166,21 +169,27 @@ def _eroded(faces: np.ndarray, face_mask: np.ndarray, n_vertices: int, rings: in
     return face_mask & ~outside[faces].any(axis=1)
 
 
-def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: float, border_rings: int = 2) -> dict:
+def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: float, border_rings: int = 2,
+               max_distance_mm: float = 10.0) -> dict:
     """Scan-to-S_L point-to-surface distances over the facial region, in mm.
 
     Counted are the scan vertices whose closest point on S_L lies on a facial face at least
-    ``border_rings`` rings inside the region's border: a scan point beyond the border (neck,
-    hair, ears) projects onto the border and would measure the scan's extent, not the wrap."""
+    ``border_rings`` rings inside the region's border (a scan point beyond the border -- neck,
+    hair, ears -- projects onto the border and would measure the scan's extent, not the wrap) and
+    within ``max_distance_mm`` of S_L (farther ones are stray pieces the wrap rejected too; their
+    number is reported as ``n_beyond_max_distance``)."""
     inner = _eroded(retopo.faces, facial_faces, retopo.n_vertices, border_rings)
     cp = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
-    inside = inner[cp.faces]
-    d = cp.distances[inside] * mm_per_unit
+    dist = cp.distances * mm_per_unit
+    over = inner[cp.faces]
+    inside = over & (dist <= max_distance_mm)
+    d = dist[inside]
     if d.size == 0:
         return {"wrap_error_mm": float("nan"), "n_scan_vertices": 0}
     return {"wrap_error_mm": float(d.mean()), "rms_mm": float(np.sqrt((d ** 2).mean())),
             "median_mm": float(np.median(d)), "p95_mm": float(np.quantile(d, 0.95)), "max_mm": float(d.max()),
-            "n_scan_vertices": int(d.size), "border_rings_excluded": border_rings}
+            "n_scan_vertices": int(d.size), "n_beyond_max_distance": int((over & ~inside).sum()),
+            "border_rings_excluded": border_rings, "max_distance_mm": max_distance_mm}
 
 
 def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: np.ndarray,
@@ -235,7 +244,7 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
                                     options.spike_rings)
     retopo = template.copy(cleaned)
-    err = wrap_error(scan, retopo, facial_faces, options.mm_per_unit)
+    err = wrap_error(scan, retopo, facial_faces, options.mm_per_unit, max_distance_mm=options.reject_distance_mm)
     lmk_err = np.linalg.norm(cleaned[lmk_vertices] - np.asarray(scan_landmarks)[ok], axis=1) * options.mm_per_unit
     report = {
         "subject": subject, **err,
