@@ -256,6 +256,9 @@ Written under OUT:
   render/james/         the five REALY views of the sample scan (menpo3d's textured head "james",
                         millimetres, image-up along -y): RGB, depth EXR, mask, cameras, lights,
                         views.json and crop512/ (realy_build/render.py with render_configs/realy.toml)
+  wrap/james/           the menpo3d template wrapped onto james (aligned by its ground-truth
+                        landmarks): retopo.obj, wrap_report.json, wrap_heatmap.png
+  wrap/layout/          james's REALY layout: keypoints and the four scan regions (masks stage)
 """
 
 #: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
@@ -277,6 +280,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a render config key, e.g. --render-set cycles.samples=8 (repeatable)")
     p.add_argument("--no-render", action="store_true", help="skip rendering the sample scan")
+    p.add_argument("--no-wrap", action="store_true", help="skip wrapping the template onto the sample scan")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -306,6 +310,43 @@ def _render_sample(args: argparse.Namespace, out: Path) -> int:
            "--mesh", str(scan), "--config", args.render_config, "--out", str(out), "--seed", str(args.seed),
            *sum((["--set", x] for x in sets), [])]
     return subprocess.run(cmd, stdout=subprocess.DEVNULL).returncode
+
+
+def _wrap_sample(out: Path) -> int:
+    """Wrap menpo3d's template onto its real head scan (james), aligned by james's ground-truth
+    landmarks, and carry the region masks and keypoints to the scan."""
+    from .core.transforms import umeyama
+    from .data import menpo3d_data_dir, read_ljson, read_mesh
+    from .masks import transfer, write_subject
+    from .synth import load_synth_inputs
+    from .template_masks import save_template_masks
+    from .wrap import WrapOptions, plot_wrap_heatmap, wrap, write_wrap_outputs
+
+    folder = menpo3d_data_dir()
+    print("\n== wrapping the menpo3d template onto the sample scan james (aligned by its landmarks)", flush=True)
+    inputs = load_synth_inputs("menpo3d", None, None, None)
+    james = read_mesh(folder / "james.obj", "james")
+    landmarks = read_ljson(folder / "james.ljson", "james")
+    align = umeyama(landmarks, inputs.keypoints, with_scale=True)  # james (mm) -> the template's frame
+    scan = james.copy(align.apply(james.vertices))
+    mm_per_unit = 1.0 / align.scale
+    facial = _facial_faces(inputs, 12.0)
+    result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, align.apply(landmarks), facial,
+                  WrapOptions(mm_per_unit=mm_per_unit), subject="james")
+    result.report["alignment"] = {"s": float(align.scale), **align.to_json(),
+                                  "from": "james.ljson ground-truth landmarks onto template.ljson"}
+    wrap_dir = out / "wrap" / "james"
+    write_wrap_outputs(result, wrap_dir)
+    retopo_kp = inputs.keypoint_def.evaluate(result.retopo.vertices, result.retopo.faces)
+    plot_wrap_heatmap(scan, result.retopo, facial, retopo_kp, mm_per_unit, wrap_dir / "wrap_heatmap.png", "james: ")
+    save_template_masks(inputs.masks, out / "wrap" / "template_masks")
+    tr = transfer(scan, result.retopo, inputs.masks, retopo_kp, "james")
+    write_subject(out / "wrap" / "layout", "james", scan, tr)
+    r = result.report
+    print(f"wrap james: wrap error {r['wrap_error_mm']:.3f} mm (median {r['median_mm']:.3f}) over "
+          f"{r['n_scan_vertices']} scan vertices, {r['seconds']:.0f} s; regions on the scan: "
+          + ", ".join(f"{k} {v.size}" for k, v in tr.region_vertices.items()) + f" vertices -> {out / 'wrap'}")
+    return 3 if r["flagged"] else 0
 
 
 def _write_topology(mesh, keypoint_def, folder: Path, name: str) -> tuple[Path, Path]:
@@ -362,10 +403,13 @@ def run_demo(args: argparse.Namespace) -> int:
         codes[kind] = eval_main(eval_args + (["--quiet"] if args.quiet else []))
     if not args.no_render:
         codes["render"] = _render_sample(args, out / "render" / "james")
+    if not args.no_wrap:
+        codes["wrap"] = _wrap_sample(out)
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs under {out}: "
           f"eval_perturbed/ and eval_mean/ (REALY_error.txt, results.json/.csv, summary.txt, "
           f"per_region_errors.png, error_histogram.png, error_maps/), benchmark/template_masks.png"
-          + ("" if args.no_render else ", render/james/ (views.json, view_NN_*.png/.exr/.json, crop512/)"))
+          + ("" if args.no_render else ", render/james/ (views.json, view_NN_*.png/.exr/.json, crop512/)")
+          + ("" if args.no_wrap else ", wrap/ (james: retopo.obj, wrap_report.json, wrap_heatmap.png; layout/)"))
     return max(codes.values())
 
 
@@ -380,7 +424,7 @@ SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "wrap": (add_wrap_arguments, run_wrap, "wrap the template onto an aligned scan (S_L)", WRAP_DESCRIPTION),
     "masks": (add_masks_arguments, run_masks, "carry region masks and keypoints from S_L to the scan",
               MASKS_DESCRIPTION),
-    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth + evaluation + rendering", DEMO_DESCRIPTION),
+    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth, evaluation, rendering, wrapping", DEMO_DESCRIPTION),
 }
 
 

@@ -38,7 +38,7 @@ def test_demo_with_the_hifi3d_template(tmp_path, capsys):
 
     out = tmp_path / "demo"
     assert main(["demo", "--realy-data", str(ANCHORS / "realy_data"), "--out", str(out), "-n", "2",
-                 "--density", "1", "--workers", "1", "--quiet", "--no-render"]) == 0
+                 "--density", "1", "--workers", "1", "--quiet", "--no-render", "--no-wrap"]) == 0
     printed = capsys.readouterr().out
     assert "REALY evaluation (realy protocol): 2 evaluated, 0 failed" in printed
     means = _check_outputs(out, 2)
@@ -64,6 +64,13 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     views = json.loads((out / "render" / "james" / "views.json").read_text())["views"]
     assert [v["kind"] for v in views] == ["frontal"] + ["random"] * 4
     assert all((out / "render" / "james" / v["rgb"]).is_file() for v in views)
+    # the real scan wrapped: the paper's quality range, and its layout
+    report = json.loads((out / "wrap" / "james" / "wrap_report.json").read_text())
+    print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")
+    assert report["wrap_error_mm"] < 0.2 and not report["flagged"]
+    assert (out / "wrap" / "james" / "wrap_heatmap.png").stat().st_size > 10_000
+    assert sorted(p.name for p in (out / "wrap" / "layout" / "REALY_scan_region" / "james").glob("*.obj")) == \
+        ["cheek.obj", "forehead.obj", "mouth.obj", "nose.obj"]
     _check_outputs(out, 1)
     # the demo's topology files: the template as OBJ with a 68-row barycentric file
     rows = json.loads((out / "topology" / "menpo3d_template.txt").read_text())
