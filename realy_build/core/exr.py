@@ -23,15 +23,14 @@ table(s) of uint64, then chunks ``[int32 part] int32 y, int32 size, data``; all 
 
 from __future__ import annotations
 
-import os
 import struct
-import uuid
 import zlib
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .mesh_io import atomic_path
 
 MAGIC = 20000630
 _COMPRESSIONS = ["NONE", "RLE", "ZIPS", "ZIP", "PIZ", "PXR24", "B44", "B44A", "DWAA", "DWAB",
@@ -115,15 +114,9 @@ def write_exr(path, channels: dict, compression: str = "zip") -> None:
 
 
 def _write_atomic(path: Path, pieces) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
-    try:
-        with open(tmp, "xb") as f:
-            for piece in pieces:
-                f.write(piece)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        for piece in pieces:
+            f.write(piece)
 
 
 def _cstr(buf: bytes, pos: int) -> tuple[str, int]:

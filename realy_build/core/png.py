@@ -15,15 +15,14 @@ Format: PNG specification (Third Edition), https://www.w3.org/TR/png-3/ (chunks,
 
 from __future__ import annotations
 
-import os
 import struct
-import uuid
 import zlib
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .mesh_io import atomic_path
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _COLOR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}  # samples per pixel -> PNG colour type
@@ -59,14 +58,8 @@ def write_png(path, image: np.ndarray) -> None:
     ihdr = struct.pack(">IIBBBBB", w, h, 8, _COLOR_TYPE[bpp], 0, 0, 0)
     data = SIGNATURE + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) \
         + _chunk(b"IEND", b"")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def read_png(path) -> np.ndarray:
