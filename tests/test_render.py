@@ -225,6 +225,7 @@ def test_depth_backprojects_onto_the_mesh(rendered, james):
 
     out, manifest, markers = rendered
     surface = SurfaceQuery(james.vertices, james.faces)
+    medians = []
     for sub in ("", "crop512"):
         views = json.loads((out / sub / "views.json").read_text())["views"]
         for v in views:
@@ -237,14 +238,17 @@ def test_depth_backprojects_onto_the_mesh(rendered, james):
                 near_marker |= np.linalg.norm(pts - np.asarray(xyz), axis=1) < 3 * r
             d = surface.closest(pts[~near_marker]).distances
             footprint = zs[~near_marker] / cam.K[0, 0]  # a pixel's size on the surface
+            medians.append(float(np.median(d / footprint)))
             assert np.median(d / footprint) < 0.01, (sub, v["name"], np.median(d / footprint))
             assert np.quantile(d / footprint, 0.95) < 0.1
+    print(f"\ndepth back-projection: median distance to the mesh / pixel footprint per view {np.round(medians, 5)}")
 
 
 @pytest.mark.slow
 def test_markers_appear_where_the_camera_projects_them(rendered):
     out, manifest, markers = rendered
     centres = np.array([m[0] for m in markers])
+    offsets = []
     for v in manifest["views"]:
         cam = Camera.from_json(v)
         rgb = png.read_png(out / v["rgb"]).astype(np.float64)
@@ -258,9 +262,12 @@ def test_markers_appear_where_the_camera_projects_them(rendered):
                 continue
             vv, uu = np.mgrid[v0 - 10:v0 + 11, u0 - 10:u0 + 11]
             cu, cv = (win * uu).sum() / win.sum(), (win * vv).sum() / win.sum()
-            assert np.hypot(cu - u, cv - w) < 0.5, (v["name"], cu - u, cv - w)
+            offsets.append(float(np.hypot(cu - u, cv - w)))
+            assert offsets[-1] < 0.5, (v["name"], cu - u, cv - w)
             found += 1
         assert found >= 4, v["name"]
+    print(f"\nmarkers: {len(offsets)} found over {len(manifest['views'])} views, offset from the projection "
+          f"mean {np.mean(offsets):.3f} px, max {np.max(offsets):.3f} px")
 
 
 @pytest.mark.slow
