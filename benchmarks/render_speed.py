@@ -8,19 +8,26 @@ fx = fy = 2500, the frontal view + 4 random views of seed 0, black background):
    triangles, the same surface and texture. ``--mesh`` renders another scan instead (as it is).
 2. A reference: 1024 samples per pixel, adaptive sampling off, no denoising, the light paths of
    ``realy.toml``, Cycles seed 1 (independent of the seed-0 noise of the candidates). It takes
-   minutes per view, so it is cached in the work folder under a hash of everything that changes its
-   pixels (settings, mesh files, Blender version, render.py) and reused by later runs.
-3. A greedy coordinate search from the preset over the Cycles settings: samples {8..128} with and
-   without denoising (OpenImageDenoise), the adaptive-sampling threshold {0.01, 0.02, 0.05, off},
-   light paths (max, diffuse, glossy bounces) {(12,4,4), (4,2,1), (2,1,1)}, persistent data on/off
-   (the BVH and texture kept across the views), tile size {256, 2048}, threads {1, 2}. Every
+   15-20 minutes per 1024 x 1024 view on 2 cores, so it is cached in the work folder under a hash of
+   the settings, the mesh files and the Blender version, and reused by later runs (every run checks
+   its cameras and lights against the cached reference's; ``--fresh-reference`` renders it again).
+   ``--reference-views K`` renders only the first K views (PSNR is then over those).
+3. A greedy coordinate search from the preset over the Cycles settings: samples {4, 8, ..., 128}
+   (from the current count down while 40 dB holds, up while it does not), denoising
+   (OpenImageDenoise) toggled with its own samples sweep, the adaptive-sampling threshold {0.01,
+   0.02, 0.05, off}, light paths (max, diffuse, glossy bounces) {(12,4,4), (4,2,1), (2,1,1)} --
+   samples, adaptive and light paths twice if the first pass changed anything -- then persistent
+   data on/off (the BVH and texture kept across the views), tile size {256, 2048}, threads {1, 2}.
+   The chosen configuration is the fastest of all those tried that keeps 40 dB. Every
    configuration renders all views in a fresh process (after an untimed warm-up render that loads
    Cycles' kernels and OpenImageDenoise) and is scored by the PSNR of its 8-bit RGB against the
    reference, per view, over the whole image and over the foreground (``view_NN_mask.png``). The
    black background inflates the whole-image PSNR, so the criterion is the stricter foreground PSNR:
    its minimum over the views must be >= 40 dB. Seconds per view are render_subject's
-   ``views[i]["seconds"]`` (RGB render + 1-sample depth render + writing the files); Cycles' own
-   render jobs are timed as well (render_init -> render_complete handlers) to split them up.
+   ``views[i]["seconds"]`` (RGB render + 1-sample depth render + writing the files; the crop set is
+   off, ``output.crop_size=0``, so its extra depth render per view is not counted); Cycles' own render
+   jobs are timed as well (render_init -> render_complete handlers, wall and CPU seconds) to split
+   them up. ``--no-search`` times only the preset and the defaults.
 4. Blender's factory Cycles settings (read from bpy itself: ``CyclesRenderSettings`` property
    defaults, printed), timed on the same scene and views, then the chosen settings once more; the
    chosen seconds per view are the mean of its two runs, and the ratio is defaults / chosen.
@@ -31,16 +38,18 @@ fx = fy = 2500, the frontal view + 4 random views of seed 0, black background):
 Everything other than the Cycles settings (camera, lights, colour management "Standard", black
 world) is the preset's in every configuration. Timings are wall-clock on a shared machine: other work
 running at the same time slows them down (the load average is recorded before and after every
-configuration).
+configuration, and "util" = CPU seconds / (wall seconds x threads) of the renders, ~0.98 when the
+cores are free).
 
 Usage::
 
     .venv/bin/python benchmarks/render_speed.py [--quick] [--out results.json]
-        [--reference-views K] [--noise-check] [--work DIR] [--data MENPO3D_DATA] [--mesh SCAN.obj]
-        [--set KEY=VALUE] [--keep-renders]
+        [--reference-views K] [--no-search] [--noise-check] [--repeat N] [--work DIR]
+        [--data MENPO3D_DATA] [--mesh SCAN.obj] [--set KEY=VALUE] [--keep-renders] [--fresh-reference]
 
 ``--quick``: 2 views at 512 x 512 (fx = 1250), a 256-sample reference and a smaller search; a smoke
-test of ~5-10 minutes. The full run takes ~1 hour on 2 cores (most of it the reference, once).
+test of ~5-10 minutes. The full run on an idle 2-core machine: the reference once (~15-20 min per view,
+then cached), the search ~30-40 min, Blender's defaults ~10-20 min.
 """
 
 from __future__ import annotations
@@ -334,6 +343,8 @@ def summarise(result: dict) -> dict:
     render_wall = sum(b["rgb_render_s"] + b["depth_render_s"] for b in split if b["rgb_render_s"] is not None)
     util = round(sum(cpus) / render_wall / threads, 3) if cpus and render_wall else None
     return {"seconds_per_view": secs, "mean_s_per_view": round(float(np.mean(secs)), 3),
+            # render_subject's time outside the views: reading the mesh, building the scene, moving the folder
+            "setup_s": round(result["wall_s"] - result["manifest"]["seconds"], 2),
             "mean_render_cpu_s_per_view": round(float(np.mean(cpus)), 3) if cpus else None,
             "cpu_utilisation": util,
             "total_s": result["manifest"]["seconds"], "breakdown": split,
@@ -508,6 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--reference-samples", type=int, default=None, help="default 1024 (--quick 256)")
     ap.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
                     help=f"config override for every render (default for james: {JAMES_UP})")
+    ap.add_argument("--no-search", action="store_true",
+                    help="time only the preset and Blender's defaults (the preset is the 'chosen' if it keeps 40 dB)")
     ap.add_argument("--fresh-reference", action="store_true", help="render the reference again even if cached")
     ap.add_argument("--noise-check", action="store_true",
                     help="render the reference's view 0 again with another seed to measure the reference's own noise")
@@ -598,8 +611,10 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + HEADER, flush=True)
     start = {**preset}
     cur = search.evaluate(start, "preset")
-    samples_grid = [8, 16, 32, 64, 128]
-    if quick:  # samples with and without denoising, then light paths and persistent data
+    samples_grid = [4, 8, 16, 32, 64, 128]
+    if args.no_search:
+        pass
+    elif quick:  # samples with and without denoising, then light paths and persistent data
         cur = search.sweep_samples(cur, [16, 32, 64], "samples")
         cur = search.choice(cur, [{"denoise": not cur["cycles"]["denoise"], "samples": 64}], "denoise")
         cur = search.choice(cur, [{"max_bounces": 2, "diffuse_bounces": 1, "glossy_bounces": 1}], "bounces")
@@ -608,10 +623,10 @@ def main(argv: list[str] | None = None) -> int:
         for rnd in (1, 2):
             before = cur["id"]
             cur = search.sweep_samples(cur, samples_grid, f"samples{rnd}")
-            # denoising toggled: its own samples sweep from the top of the grid down
-            alt = {**cur["cycles"], "denoise": not cur["cycles"]["denoise"], "samples": samples_grid[-1]}
-            cur = search.best_of([cur, search.sweep_samples(search.evaluate(alt, f"denoise{rnd}"), samples_grid,
-                                                            f"denoise{rnd}")], cur)
+            if rnd == 1:  # denoising toggled: its own samples sweep from the top of the grid down (once)
+                alt = {**cur["cycles"], "denoise": not cur["cycles"]["denoise"], "samples": samples_grid[-1]}
+                cur = search.best_of([cur, search.sweep_samples(search.evaluate(alt, "denoise"), samples_grid,
+                                                                "denoise")], cur)
             thr = [{"adaptive_sampling": True, "adaptive_threshold": t} for t in (0.01, 0.02, 0.05)]
             cur = search.choice(cur, thr + [{"adaptive_sampling": False}], f"adaptive{rnd}")
             cur = search.choice(cur, [dict(zip(("max_bounces", "diffuse_bounces", "glossy_bounces"), lp))
