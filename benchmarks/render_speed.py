@@ -72,16 +72,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
-from realy_build.render_config import load_config  # noqa: E402
+from realy_build.render_config import load_config, parse_override  # noqa: E402
 
 PSNR_MIN_DB = 40.0
 TARGET_S_PER_VIEW = 10.0
 DEFAULT_DATA = ROOT.parent / "shared" / "anchors" / "menpo3d_data"
-JAMES_UP = "camera.up=[0.0,-1.0,0.0]"
 QUICK_OVERRIDES = ["image.width=512", "image.height=512", "camera.fx=1250.0", "camera.fy=1250.0",
                    "camera.cx=256.0", "camera.cy=256.0"]
 # Cycles keys of the searched configurations, in the order of the table.
-KEYS = ("samples", "adaptive_sampling", "adaptive_threshold", "denoise", "max_bounces", "diffuse_bounces",
+KEYS = ("samples", "adaptive_sampling", "adaptive_threshold", "denoise", "denoise_quality", "denoise_prefilter",
+        "denoise_passes", "max_bounces", "diffuse_bounces",
         "glossy_bounces", "persistent_data", "tile_size", "threads")
 LIGHT_PATHS = ((12, 4, 4), (4, 2, 1), (2, 1, 1))
 REF_SEED = 1  # Cycles seed of the reference: its noise is independent of the candidates' (seed 0)
@@ -218,6 +218,9 @@ def _blender_defaults(bpy) -> dict:
     out = {n: cyc_props[n].default for n in names}
     out["adaptive_threshold"] = float(f"{out['adaptive_threshold']:.6g}")  # float32 0.0099999998 -> 0.01
     out["denoiser"] = scene.cycles.denoiser  # the enum's RNA default is a bit flag; the scene's value is clean
+    for n in ("denoising_quality", "denoising_prefilter", "denoising_input_passes"):
+        if hasattr(scene.cycles, n):  # (quality: Blender 4.1+)
+            out[n] = getattr(scene.cycles, n)
     out["use_persistent_data"] = ren_props["use_persistent_data"].default
     out["threads_mode"] = ren_props["threads_mode"].default
     out["blender"] = bpy.app.version_string
@@ -231,7 +234,9 @@ def defaults_as_cycles(d: dict) -> dict:
               "switch, using the reflective one", file=sys.stderr)
     return {"samples": d["samples"], "adaptive_sampling": d["use_adaptive_sampling"],
             "adaptive_threshold": d["adaptive_threshold"], "adaptive_min_samples": d["adaptive_min_samples"],
-            "denoise": d["use_denoising"], "max_bounces": d["max_bounces"], "diffuse_bounces": d["diffuse_bounces"],
+            "denoise": d["use_denoising"], "denoise_quality": d.get("denoising_quality", "HIGH"),
+            "denoise_prefilter": d["denoising_prefilter"], "denoise_passes": d["denoising_input_passes"],
+            "max_bounces": d["max_bounces"], "diffuse_bounces": d["diffuse_bounces"],
             "glossy_bounces": d["glossy_bounces"], "transmission_bounces": d["transmission_bounces"],
             "transparent_max_bounces": d["transparent_max_bounces"], "caustics": d["caustics_reflective"],
             "persistent_data": d["use_persistent_data"], "tile_size": d["tile_size"],
@@ -366,6 +371,8 @@ def get_reference(runner: Runner, args, preset_cycles: dict, blender: str, mesh:
     cfg = load_config("realy", runner.base + cycles_overrides(ref_cycles))
     for k in ("source", "views"):
         cfg.pop(k, None)
+    for k in ("denoise_quality", "denoise_prefilter", "denoise_passes"):  # no denoising in a reference
+        cfg["cycles"].pop(k, None)
     cfg.pop("output", None)
     # The key: everything in the config that sets the pixels, the mesh files, Blender. Not render.py's code
     # (edited often): its hash is stored and compared, and every scored run checks its cameras and lights
@@ -518,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="views with a reference render (default all: 5, --quick 2); PSNR is over these")
     ap.add_argument("--reference-samples", type=int, default=None, help="default 1024 (--quick 256)")
     ap.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
-                    help=f"config override for every render (default for james: {JAMES_UP})")
+                    help="config override for every render")
     ap.add_argument("--no-search", action="store_true",
                     help="time only the preset and Blender's defaults (the preset is the 'chosen' if it keeps 40 dB)")
     ap.add_argument("--fresh-reference", action="store_true", help="render the reference again even if cached")
@@ -526,6 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="render the reference's view 0 again with another seed to measure the reference's own noise")
     ap.add_argument("--repeat", type=int, default=1,
                     help="render every configuration N times and keep the fastest (timing noise on a shared machine)")
+    ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
+                    help="with --no-search: also time the preset with these cycles keys changed (repeatable), "
+                         "e.g. --variant denoise_quality=FAST,samples=4")
+    ap.add_argument("--defaults-views", type=int, default=0, metavar="N",
+                    help="time Blender's defaults on the first N views only (default: all views)")
+    ap.add_argument("--skip-defaults", action="store_true",
+                    help="exploration only: do not time Blender's defaults (the ratio is then not reported)")
     ap.add_argument("--keep-renders", action="store_true", help="keep every configuration's images in the work folder")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     return ap
@@ -566,7 +580,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         src = find_data(args.data) / "james.obj"
         levels = args.subdivide if args.subdivide is not None else 2
-        base = list(args.overrides) if args.overrides is not None else [JAMES_UP]
+        base = list(args.overrides or [])
     if quick:
         base = QUICK_OVERRIDES + base
     n_views = 2 if quick else 5
@@ -613,7 +627,9 @@ def main(argv: list[str] | None = None) -> int:
     cur = search.evaluate(start, "preset")
     samples_grid = [4, 8, 16, 32, 64, 128]
     if args.no_search:
-        pass
+        for text in args.variant:
+            v = dict(parse_override(f"cycles.{kv}") for kv in text.split(","))
+            search.evaluate({**start, **{k.split(".", 1)[1]: x for k, x in v.items()}}, "variant")
     elif quick:  # samples with and without denoising, then light paths and persistent data
         cur = search.sweep_samples(cur, [16, 32, 64], "samples")
         cur = search.choice(cur, [{"denoise": not cur["cycles"]["denoise"], "samples": 64}], "denoise")
@@ -627,6 +643,12 @@ def main(argv: list[str] | None = None) -> int:
                 alt = {**cur["cycles"], "denoise": not cur["cycles"]["denoise"], "samples": samples_grid[-1]}
                 cur = search.best_of([cur, search.sweep_samples(search.evaluate(alt, "denoise"), samples_grid,
                                                                 "denoise")], cur)
+            if cur["cycles"]["denoise"]:  # the denoiser's own cost (5-6 s of a 1024 x 1024 view at HIGH)
+                oidn = [{"denoise_quality": q} for q in ("BALANCED", "FAST")]
+                oidn += [{"denoise_prefilter": p} for p in ("FAST", "NONE")]
+                oidn += [{"denoise_passes": p} for p in ("RGB_ALBEDO", "RGB")]
+                cur = search.choice(cur, oidn, f"oidn{rnd}")
+                cur = search.sweep_samples(cur, samples_grid, f"samples{rnd}b")
             thr = [{"adaptive_sampling": True, "adaptive_threshold": t} for t in (0.01, 0.02, 0.05)]
             cur = search.choice(cur, thr + [{"adaptive_sampling": False}], f"adaptive{rnd}")
             cur = search.choice(cur, [dict(zip(("max_bounces", "diffuse_bounces", "glossy_bounces"), lp))
@@ -642,14 +664,21 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\nBlender's default Cycles settings on the same scene and views, then the chosen settings again:",
           flush=True)
-    dflt_rec = search.evaluate(defaults_cycles, "defaults", extra=True)
+    dflt_rec = None
+    if not args.skip_defaults:
+        keep = search.runner
+        if args.defaults_views:  # Blender's defaults take minutes per view: time them on the first N views
+            search.runner = Runner(args, mesh, runner.base, min(args.defaults_views, n_views))
+        dflt_rec = search.evaluate(defaults_cycles, "defaults", extra=True)
+        search.runner = keep
     again = search.evaluate(chosen["cycles"], "chosen", extra=True) if chosen else None
 
     total = time.perf_counter() - t_start
     print("\n" + HEADER)
     for r in tried:
         print(row(r))
-    print(row(dflt_rec) + "   <- Blender defaults")
+    if dflt_rec:
+        print(row(dflt_rec) + "   <- Blender defaults")
     if again:
         print(row(again) + f"   <- #{chosen['n']} again, after the defaults")
     print(LEGEND)
@@ -667,7 +696,7 @@ def main(argv: list[str] | None = None) -> int:
     if chosen:
         # the chosen settings' seconds: the mean of its search run and its run right after the defaults
         chosen_s = (chosen["mean_s_per_view"] + again["mean_s_per_view"]) / 2
-        ratio = dflt_rec["mean_s_per_view"] / chosen_s
+        ratio = dflt_rec["mean_s_per_view"] / chosen_s if dflt_rec else float("nan")
         summary["chosen_mean_s_per_view"] = round(chosen_s, 3)
         summary["ratio_defaults_over_chosen"] = round(ratio, 2)
         summary["target_s_per_view"] = TARGET_S_PER_VIEW
@@ -679,8 +708,9 @@ def main(argv: list[str] | None = None) -> int:
               f"(whole image {chosen['min_psnr_db']:.2f} dB)"
               + ("" if quick else f"; target <= {TARGET_S_PER_VIEW:g} s/view "
                                   f"{'met' if summary['target_met'] else 'NOT met'}"))
-        print(f"Blender defaults: {dflt_rec['mean_s_per_view']:.2f} s/view (min foreground PSNR "
-              f"{dflt_rec['min_psnr_fg_db']:.2f} dB); defaults / chosen = {ratio:.1f}x")
+        if dflt_rec:
+            print(f"Blender defaults: {dflt_rec['mean_s_per_view']:.2f} s/view (min foreground PSNR "
+                  f"{dflt_rec['min_psnr_fg_db']:.2f} dB); defaults / chosen = {ratio:.1f}x")
     else:
         print(f"\nno configuration reached {PSNR_MIN_DB} dB")
     print(f"total run time {total / 60:.1f} min (reference {'cached' if ref_info['cached'] else 'rendered'})")

@@ -191,6 +191,110 @@ def run_wrap(args: argparse.Namespace) -> int:
     return 3 if r["flagged"] else EXIT_OK
 
 
+# ------------------------------------------------------------------------------------- align
+
+ALIGN_DESCRIPTION = """\
+Rescale and pose raw scans S_H into the template's frame (realy_build/align.py): starting from
+the scan's own landmarks (--init-landmarks) or from an automatic start that copes with any
+orientation (24 views along the scan's principal axes, the best detection wins; 48 diagonal
+views more if none finds a face), repeat: render a frontal image under the current transform
+(Cycles, the 'preview' preset at --resolution), detect 2D landmarks (--detector), lift them onto
+the scan by ray casting, re-solve scale, rotation and translation to the template's 3D points
+(Umeyama, reflection-safe, outliers rejected), until the change is below the tolerances.
+
+MediaPipe's 478 points are related to the template by a calibration made once per template
+(the template rendered and detected itself; cached under ~/.cache/realy-suite/calibration, or
+$REALY_CACHE) unless --calibration gives a mapping; dlib's 68 points are the template's iBUG-68
+keypoints. Silhouette points (jaw, face oval) are left out of the solve.
+
+Written in OUT (one scan) or OUT/<subject>/ (several): aligned.obj with its material and
+texture (aligned = scale * R @ x + t for every scan vertex x; inputs untouched), alignment.json
+(scale, R, t, metrical_scale = scan-unit-mm / scale = mm per aligned unit, the 2D and lifted 3D
+landmarks, per-iteration residuals and changes), frontal.png (the last frontal render, landmarks
+drawn: green used, red rejected). A subject that fails (no face from any orientation, no
+convergence, an implausible fit, bad input) gets a one-line error and nothing written; the
+others go on. Exit code 1 when any subject failed, 2 for a bad argument.
+"""
+
+
+def add_align_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scan", type=Path, required=True, nargs="+", metavar="SCAN",
+                   help="raw scan(s): OBJ with MTL + texture (or PLY with vertex colours; any mesh with --shaded)")
+    _add_template_arguments(p)
+    p.set_defaults(template="menpo3d")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--init-landmarks", type=Path, metavar="FILE",
+                   help="the scan's own 3D landmarks for the start ('x y z' rows or .ljson; 68 iBUG or the "
+                        "template's keypoint count); with several scans, FILE may contain {subject}")
+    p.add_argument("--detector", choices=("mediapipe", "dlib"), default="mediapipe",
+                   help="2D landmark detector (default: %(default)s)")
+    p.add_argument("--calibration", type=Path, metavar="FILE",
+                   help="MediaPipe-to-template mapping (JSON faces/bary or one vertex index per line) instead of "
+                        "the automatic calibration")
+    p.add_argument("--shaded", action="store_true", help="render without the texture (plain skin shading)")
+    p.add_argument("--resolution", type=int, default=512, metavar="PX",
+                   help="side of the frontal image (default: %(default)s)")
+    p.add_argument("--max-iterations", type=int, default=10, metavar="N", help="(default: %(default)s)")
+    p.add_argument("--tol-rotation-deg", type=float, default=0.2, metavar="X", help="(default: %(default)s)")
+    p.add_argument("--tol-translation-mm", type=float, default=0.3, metavar="X", help="(default: %(default)s)")
+    p.add_argument("--tol-scale", type=float, default=0.003, metavar="X",
+                   help="relative change of the scale (default: %(default)s)")
+    p.add_argument("--scan-unit-mm", type=float, default=1.0, metavar="X",
+                   help="millimetres per unit of the raw scan (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+
+
+def run_align(args: argparse.Namespace) -> int:
+    from .align import AlignmentError, AlignSettings, main_log, run
+    from .data import load_template
+    from .landmarks import DetectorUnavailable, get_detector
+
+    checks = [(args.resolution >= 64, "--resolution must be at least 64"),
+              (args.max_iterations >= 1, "--max-iterations must be at least 1"),
+              (args.scan_unit_mm > 0, "--scan-unit-mm must be positive"),
+              (min(args.tol_rotation_deg, args.tol_translation_mm, args.tol_scale) > 0, "tolerances must be positive")]
+    for ok, msg in checks:
+        if not ok:
+            print(f"realy-build align: error: {msg}", file=sys.stderr)
+            return EXIT_INPUT_ERROR
+    template = load_template(args.template, args.realy_data, args.template_keypoints)
+    settings = AlignSettings(detector=args.detector, resolution=args.resolution, max_iterations=args.max_iterations,
+                             tol_rotation_deg=args.tol_rotation_deg, tol_translation_mm=args.tol_translation_mm,
+                             tol_scale=args.tol_scale, shaded=args.shaded, scan_unit_mm=args.scan_unit_mm)
+    try:
+        detector = get_detector(args.detector)
+    except DetectorUnavailable as exc:
+        print(f"realy-build align: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    scans = list(args.scan)
+    failed = []
+    try:
+        for k, scan in enumerate(scans, 1):
+            subject = Path(scan).stem
+            out = Path(args.out) if len(scans) == 1 else Path(args.out) / subject
+            init = None
+            if args.init_landmarks is not None:
+                init = Path(str(args.init_landmarks).replace("{subject}", subject))
+            log = (lambda msg: None) if args.quiet else main_log(subject)
+            try:
+                doc = run(scan, template, out, settings, init, args.calibration, subject, log, detector)
+            except (InputError, AlignmentError) as exc:
+                print(f"realy-build align: [{k}/{len(scans)}] FAILED {exc.line()}", file=sys.stderr, flush=True)
+                failed.append(subject)
+                continue
+            last = doc["iterations"][-1]
+            print(f"align [{k}/{len(scans)}] {subject}: scale {doc['scale']:.6g}, metrical scale "
+                  f"{doc['metrical_scale']:.6g} mm/unit, {len(doc['iterations'])} iterations, median landmark residual "
+                  f"{last['median_residual_mm']:.2f} mm ({last['inliers']} inliers), {doc['seconds']:.1f} s -> {out}",
+                  flush=True)
+    finally:
+        detector.close()
+    if len(scans) > 1 or failed:
+        print(f"align: {len(scans) - len(failed)} of {len(scans)} aligned" +
+              (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    return 1 if failed else EXIT_OK
+
+
 # ------------------------------------------------------------------------------------- masks
 
 MASKS_DESCRIPTION = """\
@@ -254,10 +358,14 @@ Written under OUT:
   predictions/mean      the template itself (a "mean face" method)
   eval_perturbed/, eval_mean/   realy-eval outputs: REALY_error.txt, results, plots, error maps
   render/james/         the five REALY views of the sample scan (menpo3d's textured head "james",
-                        millimetres, image-up along -y): RGB, depth EXR, mask, cameras, lights,
-                        views.json and crop512/ (realy_build/render.py with render_configs/realy.toml)
-  wrap/james/           the menpo3d template wrapped onto james (aligned by its ground-truth
-                        landmarks): retopo.obj, wrap_report.json, wrap_heatmap.png
+                        millimetres, y up): RGB, depth EXR, mask, cameras, lights, views.json and
+                        crop512/ (realy_build/render.py with render_configs/realy.toml)
+  align/raw/            james in a seeded random pose and scale (a "raw scan")
+  align/james/          realy-build align of that raw scan to the menpo3d template from scratch:
+                        aligned.obj (+ texture), alignment.json, frontal.png (landmarks drawn)
+  wrap/james/           the menpo3d template wrapped onto the aligned james (its own 68 landmarks
+                        carried through the transforms guide the wrap): retopo.obj,
+                        wrap_report.json, wrap_heatmap.png
   wrap/layout/          james's REALY layout: keypoints and the four scan regions (masks stage)
 """
 
@@ -280,6 +388,8 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a render config key, e.g. --render-set cycles.samples=8 (repeatable)")
     p.add_argument("--no-render", action="store_true", help="skip rendering the sample scan")
+    p.add_argument("--no-align", action="store_true",
+                   help="skip aligning the sample scan from a random pose (the wrap then uses its landmarks)")
     p.add_argument("--no-wrap", action="store_true", help="skip wrapping the template onto the sample scan")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -294,7 +404,7 @@ def _render_sample(args: argparse.Namespace, out: Path) -> int:
     from .data import menpo3d_data_dir
 
     scan = menpo3d_data_dir() / "james.obj"
-    sets = ["camera.up=[0.0,-1.0,0.0]", *args.render_set]  # james's image-up is -y
+    sets = list(args.render_set)
     print(f"\n== rendering the sample scan {scan.name} ({args.render_config} preset)", flush=True)
     if importlib.util.find_spec("bpy") is not None:
         from .render import main as render_main
@@ -312,10 +422,58 @@ def _render_sample(args: argparse.Namespace, out: Path) -> int:
     return subprocess.run(cmd, stdout=subprocess.DEVNULL).returncode
 
 
-def _wrap_sample(out: Path) -> int:
-    """Wrap menpo3d's template onto its real head scan (james), aligned by james's ground-truth
-    landmarks, and carry the region masks and keypoints to the scan."""
-    from .core.transforms import umeyama
+def _align_sample(args: argparse.Namespace, out: Path):
+    """Put menpo3d's textured head scan (james) in a seeded random pose and scale, then align it to
+    the menpo3d template from scratch (automatic start, MediaPipe). Returns (alignment document,
+    applied similarity) or None when the alignment could not run or failed."""
+    import importlib.util
+    import shutil
+
+    import numpy as np
+
+    from .align import AlignmentError, AlignSettings, run
+    from .core.mesh_io import write_obj
+    from .core.transforms import Similarity, random_rotation
+    from .data import load_template, menpo3d_data_dir, read_mesh
+    from .landmarks import DetectorUnavailable
+
+    print("\n== aligning the sample scan james from a random pose (render -> detect -> lift -> solve)", flush=True)
+    if importlib.util.find_spec("bpy") is None:
+        print("demo: align skipped: it renders in-process and needs the bpy wheel (pip install bpy==5.0.1)")
+        return None
+    folder = menpo3d_data_dir()
+    rng = np.random.default_rng([args.seed, 5])
+    applied = Similarity(float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))), random_rotation(rng),
+                         rng.uniform(-500.0, 500.0, 3))
+    raw_dir = out / "align" / "raw"
+    raw_dir.mkdir(parents=True, exist_ok=True)
+    james = read_mesh(folder / "james.obj", "james")
+    write_obj(raw_dir / "james.obj", james.copy(applied.apply(james.vertices)))
+    for f in ("james.obj.mtl", "james.jpg"):
+        shutil.copyfile(folder / f, raw_dir / f)
+    settings = AlignSettings(scan_unit_mm=1.0 / applied.scale)  # james is in mm; the raw copy is scaled
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(f"align james: {msg}", flush=True))
+    try:
+        doc = run(raw_dir / "james.obj", load_template("menpo3d"), out / "align" / "james", settings, None, None,
+                  "james", log)
+    except (DetectorUnavailable, AlignmentError, InputError) as exc:
+        line = exc.line() if hasattr(exc, "line") else str(exc)
+        print(f"demo: align failed: {line}", file=sys.stderr)
+        return None
+    last = doc["iterations"][-1]
+    print(f"align james: applied scale {applied.scale:.3f}, recovered scale {doc['scale']:.6g} (metrical scale "
+          f"{doc['metrical_scale']:.6g} mm/unit), {len(doc['iterations'])} iterations, median landmark residual "
+          f"{last['median_residual_mm']:.2f} mm, {doc['seconds']:.0f} s -> {out / 'align' / 'james'}", flush=True)
+    return doc, applied
+
+
+def _wrap_sample(out: Path, aligned=None) -> int:
+    """Wrap menpo3d's template onto its real head scan (james) and carry the region masks and
+    keypoints to the scan. ``aligned``: the result of :func:`_align_sample` (the scan as the
+    alignment stage posed it); without it, james aligned by its ground-truth landmarks."""
+    import numpy as np
+
+    from .core.transforms import Similarity, umeyama
     from .data import menpo3d_data_dir, read_ljson, read_mesh
     from .masks import transfer, write_subject
     from .synth import load_synth_inputs
@@ -323,18 +481,28 @@ def _wrap_sample(out: Path) -> int:
     from .wrap import WrapOptions, plot_wrap_heatmap, wrap, write_wrap_outputs
 
     folder = menpo3d_data_dir()
-    print("\n== wrapping the menpo3d template onto the sample scan james (aligned by its landmarks)", flush=True)
     inputs = load_synth_inputs("menpo3d", None, None, None)
     james = read_mesh(folder / "james.obj", "james")
     landmarks = read_ljson(folder / "james.ljson", "james")
-    align = umeyama(landmarks, inputs.keypoints, with_scale=True)  # james (mm) -> the template's frame
+    if aligned is not None:
+        doc, applied = aligned
+        print("\n== wrapping the menpo3d template onto the sample scan james (as the align stage posed it)",
+              flush=True)
+        rec = Similarity(doc["scale"], np.array(doc["R"]), np.array(doc["t"]))
+        align = rec.compose(applied)  # james (mm) -> the template's frame, through the raw pose
+        source = "realy-build align from a random pose (align/james/alignment.json)"
+        mm_per_unit = float(doc["metrical_scale"])
+    else:
+        print("\n== wrapping the menpo3d template onto the sample scan james (aligned by its landmarks)", flush=True)
+        align = umeyama(landmarks, inputs.keypoints, with_scale=True)  # james (mm) -> the template's frame
+        source = "james.ljson ground-truth landmarks onto template.ljson"
+        mm_per_unit = 1.0 / align.scale
+    # the wrap's landmark term: james' own 68 landmarks (a dataset's sparse keypoints), carried along
     scan = james.copy(align.apply(james.vertices))
-    mm_per_unit = 1.0 / align.scale
     facial = _facial_faces(inputs, 12.0)
     result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, align.apply(landmarks), facial,
                   WrapOptions(mm_per_unit=mm_per_unit), subject="james")
-    result.report["alignment"] = {"s": float(align.scale), **align.to_json(),
-                                  "from": "james.ljson ground-truth landmarks onto template.ljson"}
+    result.report["alignment"] = {"s": float(align.scale), **align.to_json(), "from": source}
     wrap_dir = out / "wrap" / "james"
     write_wrap_outputs(result, wrap_dir)
     retopo_kp = inputs.keypoint_def.evaluate(result.retopo.vertices, result.retopo.faces)
@@ -403,12 +571,17 @@ def run_demo(args: argparse.Namespace) -> int:
         codes[kind] = eval_main(eval_args + (["--quiet"] if args.quiet else []))
     if not args.no_render:
         codes["render"] = _render_sample(args, out / "render" / "james")
+    aligned = None
+    if not args.no_align:
+        aligned = _align_sample(args, out)
+        codes["align"] = 0 if aligned is not None else 1
     if not args.no_wrap:
-        codes["wrap"] = _wrap_sample(out)
+        codes["wrap"] = _wrap_sample(out, aligned)
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs under {out}: "
           f"eval_perturbed/ and eval_mean/ (REALY_error.txt, results.json/.csv, summary.txt, "
           f"per_region_errors.png, error_histogram.png, error_maps/), benchmark/template_masks.png"
           + ("" if args.no_render else ", render/james/ (views.json, view_NN_*.png/.exr/.json, crop512/)")
+          + ("" if args.no_align else ", align/james/ (aligned.obj, alignment.json, frontal.png)")
           + ("" if args.no_wrap else ", wrap/ (james: retopo.obj, wrap_report.json, wrap_heatmap.png; layout/)"))
     return max(codes.values())
 
@@ -421,6 +594,8 @@ Run = Callable[[argparse.Namespace], int]
 #: subcommand -> (add_arguments, run, one-line help, description shown by ``COMMAND --help``)
 SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "synth": (add_synth_arguments, run_synth, "make a synthetic benchmark with exact ground truth", SYNTH_DESCRIPTION),
+    "align": (add_align_arguments, run_align, "rescale and pose raw scans into the template's frame (landmarks)",
+              ALIGN_DESCRIPTION),
     "wrap": (add_wrap_arguments, run_wrap, "wrap the template onto an aligned scan (S_L)", WRAP_DESCRIPTION),
     "masks": (add_masks_arguments, run_masks, "carry region masks and keypoints from S_L to the scan",
               MASKS_DESCRIPTION),

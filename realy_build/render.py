@@ -368,6 +368,7 @@ def _configure(bpy, cfg: dict, warn) -> bool:
     scene.world = world
     bpy.context.view_layer.use_pass_z = True
     denoise = False
+    cyc.use_denoising = False
     if c["denoise"]:
         try:
             cyc.use_denoising = True
@@ -376,8 +377,14 @@ def _configure(bpy, cfg: dict, warn) -> bool:
         except (TypeError, AttributeError):
             cyc.use_denoising = False
             warn("this Blender has no OpenImageDenoise: rendering without denoising")
-    else:
-        cyc.use_denoising = False
+    if denoise:
+        cyc.denoising_prefilter = c["denoise_prefilter"]
+        cyc.denoising_input_passes = c["denoise_passes"]
+        if hasattr(cyc, "denoising_quality"):  # Blender 4.1+
+            cyc.denoising_quality = c["denoise_quality"]
+        elif c["denoise_quality"] != "HIGH":
+            warn(f"this Blender has no denoising quality setting: cycles.denoise_quality = "
+                 f"{c['denoise_quality']} ignored (HIGH)")
     return denoise
 
 
@@ -514,6 +521,87 @@ def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | st
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+class PreviewScene:
+    """One Blender scene holding a mesh, rendered through any number of cameras in one session.
+
+    The alignment stage's loop (render a frontal image, detect landmarks, re-solve) moves the
+    camera, never the mesh: the scan is loaded once. The lights follow the camera (the config's
+    ``light_preset``, default "soft", without jitter), so every image is lit the same way relative
+    to the view. ``shaded=True`` ignores the texture (the plain skin material). Images come back
+    as (H, W, 3) uint8 sRGB arrays; nothing is left on disk.
+    """
+
+    def __init__(self, mesh: Mesh, mesh_path: str | Path | None, cfg: dict | str = "preview", *,
+                 shaded: bool = False, subject: str | None = None, light_preset: str = "soft", warn=None):
+        self.bpy = bpy = _bpy()
+        self.cfg = load_config(cfg) if isinstance(cfg, (str, Path)) else cfg
+        self.subject = subject or (Path(mesh_path).stem if mesh_path else "mesh")
+        self.warn = warn or (lambda msg: print(f"realy-render: warning: subject {self.subject}: {msg}",
+                                               file=sys.stderr))
+        if light_preset not in self.cfg["light_presets"]:
+            raise InputError(f"unknown light preset {light_preset!r}", self.cfg.get("source"), self.subject)
+        self.preset = self.cfg["light_presets"][light_preset]
+        texture = None
+        if not shaded and mesh_path is not None and Path(mesh_path).suffix.lower() == ".obj":
+            texture = _texture_path(mesh, Path(mesh_path), self.subject)
+        self.textured = texture is not None
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        self.scene = bpy.context.scene
+        _configure(bpy, self.cfg, self.warn)
+        _add_mesh_object(bpy, "scan", mesh, _material(bpy, "skin", self.cfg, texture,
+                                                          mesh.vertex_colors is not None and not shaded, self.subject))
+        self.cam_obj = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+        self.scene.collection.objects.link(self.cam_obj)
+        self.scene.camera = self.cam_obj
+        v = mesh.vertices
+        self.centre = (v.min(axis=0) + v.max(axis=0)) / 2
+        self.extent = float(np.ptp(v, axis=0).max())
+        self.lights: list = []
+        self.renders = 0
+        self.render_seconds = 0.0
+        self._tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f".realy-preview-{os.getpid()}-{id(self)}"
+
+    def render(self, camera: Camera, samples: int | None = None, denoise: bool | None = None) -> np.ndarray:
+        """The image through ``camera``; ``samples`` / ``denoise`` override the config for this image."""
+        t0 = time.perf_counter()
+        bpy, scene = self.bpy, self.scene
+        cyc = scene.cycles
+        keep = (cyc.samples, cyc.use_denoising)
+        if samples is not None:
+            cyc.samples = int(samples)
+        if denoise is not None:
+            cyc.use_denoising = bool(denoise) and keep[1]
+        cam = _set_camera(bpy, self.cam_obj, camera)
+        dist = float(np.linalg.norm(cam.centre - self.centre))
+        self.cam_obj.data.clip_start = max(dist - self.extent * 2, dist * 0.01)
+        self.cam_obj.data.clip_end = dist + self.extent * 4
+        lcfg = {"direction_jitter_deg": 0.0, "power_jitter": 0.0}
+        rng = np.random.default_rng(0)
+        self.lights = _set_lights(bpy, _light_setup(rng, "preview", self.preset, cam, self.centre, lcfg), self.lights)
+        _image_format(scene, "PNG")
+        self._tmp.mkdir(parents=True, exist_ok=True)
+        path = self._tmp / "frame.png"
+        scene.render.filepath = str(path)
+        try:
+            bpy.ops.render.render(write_still=True)
+            rgb = png.read_png(path)
+        finally:
+            path.unlink(missing_ok=True)
+            cyc.samples, cyc.use_denoising = keep
+        self.renders += 1
+        self.render_seconds += time.perf_counter() - t0
+        return rgb[..., :3] if rgb.ndim == 3 else np.repeat(rgb[..., None], 3, axis=2)
+
+    def close(self) -> None:
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def _write_view(folder: Path, name: str, cam: Camera, depth: np.ndarray, view: dict | None, common: dict,

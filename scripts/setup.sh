@@ -15,6 +15,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing realy-suite and its dependencies into .venv" >&2
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet -e '.[all]'
+  # MediaPipe's last release with the legacy FaceMesh and its bundled model; its runtime dependencies
+  # are in the 'detect' extra (see pyproject.toml for why --no-deps)
+  .venv/bin/python -m pip install --quiet --no-deps 'mediapipe==0.10.21'
   echo "$want" > "$stamp"
 fi
 # A real Blender binary for `blender -b -P realy_build/render.py` (the tests compare it with the bpy

@@ -27,7 +27,7 @@ from realy_build.render_config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 ANCHOR_MENPO = Path(__file__).resolve().parents[2] / "shared" / "anchors" / "menpo3d_data"
-FAST = ["cycles.samples=4", "cycles.denoise=false", "cycles.adaptive_sampling=false", "camera.up=[0.0,-1.0,0.0]"]
+FAST = ["cycles.samples=4", "cycles.denoise=false", "cycles.adaptive_sampling=false"]
 SMALL = ["image.width=256", "image.height=256", "camera.fx=625.0", "camera.fy=625.0", "camera.cx=128.0",
          "camera.cy=128.0", "output.crop_size=128"]
 
@@ -69,6 +69,24 @@ def test_camera_formulas_round_trip_exactly():
         np.testing.assert_allclose(back.t, cam.t, atol=1e-9)
     # REALY's intrinsics are exact in Blender's float32 (lens 87.890625 mm, shift -2^-11)
     assert b["lens"] == 87.890625 and b["shift_x"] == -2.0 ** -11 and b["shift_y"] == 2.0 ** -11
+
+
+def test_look_at_keeps_up_up_and_right_right(james):
+    """A camera on +z looking at the origin with up = +y sees +y above and +x to the right (no
+    180-degree turn); james (y up, looking along +z) comes out upright in the frontal view."""
+    cam = look_at(intrinsics(100.0, 100.0, 50.0, 50.0), 100, 100, np.array([0.0, 0.0, 10.0]), np.zeros(3),
+                  np.array([0.0, 1.0, 0.0]))
+    uv, _ = cam.project(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]))
+    assert uv[0, 1] < 50 - 5 and abs(uv[0, 0] - 50) < 1e-9  # up is up the image
+    assert uv[1, 0] > 50 + 5 and abs(uv[1, 1] - 50) < 1e-9  # +x is to the right
+    assert np.linalg.det(cam.R) == pytest.approx(1.0)
+    from realy_build.data import read_ljson
+
+    front = plan_views(james, load_config("realy"), 0)[0]["camera"]
+    lm = read_ljson(Path(james.path).with_name("james.ljson"))
+    uv, _ = front.project(lm)
+    assert uv[36:48, 1].mean() < uv[48:68, 1].mean() - 100  # eyes above the mouth
+    assert uv[42:48, 0].mean() > uv[36:42, 0].mean() + 100  # the subject's left eye on the image's right
 
 
 def test_crop_camera_maps_points_like_the_resampling():

@@ -163,7 +163,7 @@ def look_at(K: np.ndarray, width: int, height: int, eye: np.ndarray, target: np.
     """The camera at ``eye`` looking at ``target`` with image-up along ``up``."""
     z = np.asarray(target, float) - np.asarray(eye, float)
     z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, float))  # camera y points down the image
+    x = np.cross(z, np.asarray(up, float))  # right-handed x = y * z with the camera's y = -up (image down)
     if np.linalg.norm(x) < 1e-9:
         raise ValueError("the up vector is parallel to the viewing direction")
     x /= np.linalg.norm(x)

@@ -52,6 +52,28 @@ class SurfaceQuery:
         """Barycentric weights (q, 3) of closest points in their triangles."""
         return barycentric_weights(cp.points, self.vertices[self.faces[cp.faces]])
 
+    def intersect_rays(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First hits of rays ``origin + t * direction`` (t > 0): triangle (-1 for a miss), t (nan), points.
+
+        libigl's AABB ray query; the hit points are recomputed in float64 from t.
+        """
+        o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3)
+        if o.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3))
+        fid, t, _ = self._tree.intersect_ray_first(self.vertices, self.faces, o, d)
+        fid = np.asarray(fid, dtype=np.int64)
+        t = np.where(fid >= 0, np.asarray(t, dtype=np.float64), np.nan)
+        hit = np.flatnonzero(fid >= 0)
+        if hit.size:  # refine t on the hit triangle's plane in float64 (the query's t is less precise)
+            tri = self.vertices[self.faces[fid[hit]]]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            den = np.einsum("ij,ij->i", n, d[hit])
+            ok = np.abs(den) > 1e-300
+            t_ref = np.einsum("ij,ij->i", n, tri[:, 0] - o[hit]) / np.where(ok, den, 1.0)
+            t[hit] = np.where(ok, t_ref, t[hit])
+        return fid, t, o + t[:, None] * d
+
 
 class PointQuery:
     """Nearest points of a fixed point set (a KD-tree)."""
