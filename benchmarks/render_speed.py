@@ -481,7 +481,11 @@ def row(r: dict) -> str:
     lp = f"{c['max_bounces']}/{c['diffuse_bounces']}/{c['glossy_bounces']}"
     per = " ".join(f"{s:5.1f}" for s in r["seconds_per_view"])
     fg = " ".join(f"{p['psnr_fg_db']:5.1f}" for p in r["psnr"])
-    return (f"{r['n']:>3} {r['stage']:<10} {c['samples']:>5} {adapt:>6} {'on' if c['denoise'] else 'off':>4} {lp:>8} "
+    dn = "off"
+    if c["denoise"]:  # quality / prefilter / guide passes, one letter each (H B F / A F N / N A R)
+        dn = (c.get("denoise_quality", "HIGH")[0] + c.get("denoise_prefilter", "ACCURATE")[0]
+              + {"RGB_ALBEDO_NORMAL": "N", "RGB_ALBEDO": "A", "RGB": "R"}[c.get("denoise_passes", "RGB_ALBEDO_NORMAL")])
+    return (f"{r['n']:>3} {r['stage']:<10} {c['samples']:>5} {adapt:>6} {dn:>4} {lp:>8} "
             f"{'on' if c['persistent_data'] else 'off':>4} {c['tile_size']:>5} {c['threads'] or 'auto':>4} "
             f"{r['mean_s_per_view']:7.2f} {r['mean_render_cpu_s_per_view'] or 0:6.1f} {r['cpu_utilisation'] or 0:4.2f}  [{per}]  {r['min_psnr_db']:6.2f} {r['min_psnr_fg_db']:6.2f} [{fg}] "
             f"{'ok' if r['ok'] else '--'}")
@@ -492,7 +496,8 @@ HEADER = (f"{'#':>3} {'stage':<10} {'spp':>5} {'adapt':>6} {'dn':>4} {'bounces':
 LEGEND = ("s/view: mean wall seconds per view (RGB + depth render + files); cpu_s: CPU seconds per view of the two "
           "Cycles renders, all threads;\nutil: cpu_s / (render wall s x threads), below ~0.9 when other work shares "
           "the cores; PSNR / fgPSNR: minimum over the views, whole image / foreground mask, dB; "
-          "bounces: max/diffuse/glossy; adapt: adaptive threshold; dn: denoising (OpenImageDenoise)")
+          "bounces: max/diffuse/glossy; adapt: adaptive threshold; dn: OpenImageDenoise quality (High/Balanced/"
+          "Fast), prefilter (Accurate/Fast/None), guide passes (albedo+Normal, Albedo, Rgb only)")
 
 
 # ------------------------------------------------------------------------------------------ main

@@ -44,6 +44,8 @@ protocols
   realy   reproduces the public REALY code, quirks included (default)
   paper   follows the paper where the code differs (see README, "Protocols")
 
+realy-eval basis --meshes DIR --out NAME.npz exports a PCA 3DMM basis (realy-eval basis --help).
+
 The exit code is 0 when every subject was evaluated, 1 when some failed (they are listed in
 summary.txt and results.json; the others are still evaluated), 2 for unusable arguments.
 """
@@ -231,6 +233,10 @@ def _progress(bar, rec: SubjectRecord) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "basis":  # realy-eval basis ...: the PCA basis export
+        from .basis_cli import main as basis_main
+
+        return basis_main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.workers < 1:
         build_parser().error("--workers must be at least 1")
