@@ -14,6 +14,19 @@ ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
 
 
+@pytest.fixture(scope="session")
+def menpo_dir() -> Path:
+    """menpo3d's data (template.ply/.ljson, the james scan): ../shared's copy, else the cached fetch."""
+    if (ANCHORS / "menpo3d_data" / "james.obj").is_file():
+        return ANCHORS / "menpo3d_data"
+    from realy_build.data import menpo3d_data_dir
+
+    try:
+        return menpo3d_data_dir()
+    except Exception as exc:  # pragma: no cover - offline machine without ../shared
+        pytest.skip(f"menpo3d sample data unavailable ({exc})")
+
+
 @dataclass(frozen=True)
 class Bench:
     """A synthetic benchmark in the REALY layout (3 subjects, density 1) and its sample predictions."""

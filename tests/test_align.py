@@ -29,8 +29,6 @@ from realy_build.core.geometry import SurfaceQuery
 from realy_build.core.mesh_io import Mesh, read_obj, write_obj
 from realy_build.core.transforms import Similarity, random_rotation, rotation_angle_deg, umeyama
 
-ANCHOR_MENPO = Path(__file__).resolve().parents[2] / "shared" / "anchors" / "menpo3d_data"
-QUIET = ("W0000", "I0000", "WARNING: All log", "INFO: Created")
 
 
 def _have(module: str) -> bool:
@@ -46,18 +44,6 @@ needs_dlib = pytest.mark.skipif(not (_have("dlib") and _have("face_recognition_m
 
 
 # ------------------------------------------------------------------------------------ fixtures
-
-@pytest.fixture(scope="module")
-def menpo_dir() -> Path:
-    if (ANCHOR_MENPO / "james.obj").is_file():
-        return ANCHOR_MENPO
-    from realy_build.data import menpo3d_data_dir
-
-    try:
-        return menpo3d_data_dir()
-    except Exception as exc:  # pragma: no cover - offline machine without ../shared
-        pytest.skip(f"menpo3d sample data unavailable ({exc})")
-
 
 @pytest.fixture(scope="module")
 def template(menpo_dir):
@@ -251,6 +237,20 @@ def test_cli_refuses_bad_input_with_one_line_and_writes_nothing(tmp_path, menpo_
         assert not out.exists() or not any(out.iterdir())
 
 
+def test_a_missing_detector_says_what_to_install(monkeypatch):
+    import sys
+
+    from realy_build.landmarks import DetectorUnavailable, get_detector
+
+    for name, module, words in (("mediapipe", "mediapipe", "mediapipe==0.10.21"), ("dlib", "dlib", "dlib-bin")):
+        monkeypatch.setitem(sys.modules, module, None)  # import fails as if not installed
+        with pytest.raises(DetectorUnavailable) as err:
+            get_detector(name)
+        assert "pip install" in str(err.value) and words in str(err.value)
+    with pytest.raises(ValueError):
+        get_detector("facexlib")
+
+
 # ---------------------------------------------------------------------------------- detectors
 
 def _frontal_james(james, template, reference, size=512, shaded=False):
@@ -261,8 +261,7 @@ def _frontal_james(james, template, reference, size=512, shaded=False):
     settings = A.AlignSettings(resolution=size)
     tcam = A.template_camera(template.keypoints, settings)
     cam = A.camera_in_scan(tcam.camera, reference)
-    with PreviewScene(mesh, Path(ANCHOR_MENPO / "james.obj") if (ANCHOR_MENPO / "james.obj").is_file()
-                      else Path(mesh.path), A._render_cfg(settings, size), shaded=shaded) as scene:
+    with PreviewScene(mesh, Path(mesh.path), A._render_cfg(settings, size), shaded=shaded) as scene:
         image = scene.render(cam)
     return image, cam
 
@@ -313,19 +312,25 @@ def test_mediapipe_calibration_puts_its_points_where_the_template_keypoints_are(
 
 # -------------------------------------------------------------------------------- accuracy
 
+def _check_pose_study(label: str, summary: dict, min_converged: int) -> None:
+    """Print the figures, then the issue's limits: pose invariance (median spread <= 1.5 mm, max
+    <= 3 mm, rotations within 1 degree of each other), agreement with the plain landmark fit
+    (<= 5 mm, <= 5 degrees), and how many runs converged (failures say why)."""
+    print(f"{label}: " + json.dumps({k: v for k, v in summary.items() if k != "failures"}))
+    for f in summary["failures"]:
+        print("  failure:", f)
+    assert summary["converged"] >= min_converged
+    assert summary["spread_median_mm"] <= 1.5 and summary["spread_max_mm"] <= 3.0
+    assert summary["max_rotation_between_runs_deg"] <= 1.0
+    assert summary["max_median_to_reference_mm"] <= 5.0 and summary["max_rotation_to_reference_deg"] <= 5.0
+
+
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
 def test_james_from_20_random_poses_textured(menpo_dir, james, template, reference, tmp_path):
-    summary, runs = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(), seed=20)
-    print("james, textured, mediapipe, 20 random poses: " + json.dumps({k: v for k, v in summary.items()
-                                                                       if k != "failures"}))
-    for f in summary["failures"]:
-        print("  failure:", f)
-    assert summary["converged"] >= 19
-    assert summary["spread_median_mm"] <= 1.5 and summary["spread_max_mm"] <= 3.0
-    assert summary["max_rotation_between_runs_deg"] <= 1.0
-    assert summary["max_median_to_reference_mm"] <= 5.0 and summary["max_rotation_to_reference_deg"] <= 5.0
+    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(), seed=20)
+    _check_pose_study("james, textured, mediapipe, 20 random poses", summary, 19)
 
 
 @needs_bpy
@@ -333,30 +338,18 @@ def test_james_from_20_random_poses_textured(menpo_dir, james, template, referen
 @pytest.mark.slow
 def test_james_from_20_random_poses_shaded(menpo_dir, james, template, reference, tmp_path):
     """The texture removed: the detector sees the shaded geometry only (reported, same limits)."""
-    summary, runs = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(shaded=True),
-                                seed=21)
-    print("james, shaded, mediapipe, 20 random poses: " + json.dumps({k: v for k, v in summary.items()
-                                                                     if k != "failures"}))
-    for f in summary["failures"]:
-        print("  failure:", f)
-    assert summary["converged"] >= 19
-    assert summary["spread_median_mm"] <= 1.5 and summary["spread_max_mm"] <= 3.0
-    assert summary["max_rotation_between_runs_deg"] <= 1.0
-    assert summary["max_median_to_reference_mm"] <= 5.0 and summary["max_rotation_to_reference_deg"] <= 5.0
+    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(shaded=True),
+                             seed=21)
+    _check_pose_study("james, shaded, mediapipe, 20 random poses", summary, 19)
 
 
 @needs_bpy
 @needs_dlib
 @pytest.mark.slow
 def test_james_from_random_poses_with_dlib(menpo_dir, james, template, reference, tmp_path):
-    summary, runs = _pose_study(menpo_dir, james, template, reference, tmp_path, 5,
-                                A.AlignSettings(detector="dlib"), seed=22)
-    print("james, textured, dlib, 5 random poses: " + json.dumps({k: v for k, v in summary.items()
-                                                                 if k != "failures"}))
-    assert summary["converged"] >= 5
-    assert summary["spread_median_mm"] <= 1.5 and summary["spread_max_mm"] <= 3.0
-    assert summary["max_rotation_between_runs_deg"] <= 1.0
-    assert summary["max_median_to_reference_mm"] <= 5.0 and summary["max_rotation_to_reference_deg"] <= 5.0
+    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 5,
+                             A.AlignSettings(detector="dlib"), seed=22)
+    _check_pose_study("james, textured, dlib, 5 random poses", summary, 5)
 
 
 @needs_bpy

@@ -64,8 +64,13 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     views = json.loads((out / "render" / "james" / "views.json").read_text())["views"]
     assert [v["kind"] for v in views] == ["frontal"] + ["random"] * 4
     assert all((out / "render" / "james" / v["rgb"]).is_file() for v in views)
-    # the real scan wrapped: the paper's quality range, and its layout
+    # the real scan aligned from a random pose and scale, then wrapped: the paper's quality range
+    align = json.loads((out / "align" / "james" / "alignment.json").read_text())
+    assert align["converged"] and (out / "align" / "james" / "frontal.png").is_file()
+    assert align["iterations"][-1]["median_residual_mm"] < 5.0
+    assert abs(align["metrical_scale"] * 933.0 - 1) < 0.05  # 933 template units per james mm (tests/test_align.py)
     report = json.loads((out / "wrap" / "james" / "wrap_report.json").read_text())
+    assert "realy-build align" in report["alignment"]["from"]
     print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")
     assert report["wrap_error_mm"] < 0.2 and not report["flagged"]
     assert (out / "wrap" / "james" / "wrap_heatmap.png").stat().st_size > 10_000

@@ -33,15 +33,8 @@ SMALL = ["image.width=256", "image.height=256", "camera.fx=625.0", "camera.fy=62
 
 
 @pytest.fixture(scope="module")
-def james_dir() -> Path:
-    if (ANCHOR_MENPO / "james.obj").is_file():
-        return ANCHOR_MENPO
-    from realy_build.data import menpo3d_data_dir
-
-    try:
-        return menpo3d_data_dir()
-    except Exception as exc:  # pragma: no cover - offline machine without ../shared
-        pytest.skip(f"menpo3d sample data unavailable ({exc})")
+def james_dir(menpo_dir) -> Path:
+    return menpo_dir
 
 
 @pytest.fixture(scope="module")
