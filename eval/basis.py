@@ -98,16 +98,18 @@ def load_stack(files: list[Path], progress: bool = False) -> tuple[np.ndarray, M
 def _batched_similarity(X: np.ndarray, ref: np.ndarray, with_scale: bool):
     """Umeyama similarities (reflection-safe) of every X[i] onto ``ref``: scale (m,), R (m, 3, 3),
     t (m, 3) with aligned = s R x + t."""
-    mu_x = X.mean(axis=1)  # (m, 3)
+    m, n, _ = X.shape
+    mu_x = np.matmul(np.full((1, n), 1.0 / n), X)[:, 0]  # (m, 3), batched BLAS (faster than X.mean(1))
     mu_r = ref.mean(axis=0)
     R0 = ref - mu_r
-    cov = np.einsum("nj,mni->mji", R0, X) - np.einsum("j,mi->mji", R0.sum(0), mu_x)  # (ref)^T (X - mu_x)
+    # (ref - mu_r)^T (X_i - mu_x,i) for every i; R0 sums to zero, so mu_x drops out
+    cov = np.matmul(R0.T, X)
     U, S, Vt = np.linalg.svd(cov)
     d = np.ones((X.shape[0], 3))
     d[np.linalg.det(U) * np.linalg.det(Vt) < 0, 2] = -1.0
     R = np.einsum("mij,mj,mjk->mik", U, d, Vt)
     if with_scale:
-        var = np.einsum("mni,mni->m", X, X) / X.shape[1] - np.einsum("mi,mi->m", mu_x, mu_x)
+        var = np.einsum("mk,mk->m", X.reshape(m, -1), X.reshape(m, -1)) / n - np.einsum("mi,mi->m", mu_x, mu_x)
         s = (S * d).sum(axis=1) / X.shape[1] / var
     else:
         s = np.ones(X.shape[0])
@@ -118,7 +120,8 @@ def _batched_similarity(X: np.ndarray, ref: np.ndarray, with_scale: bool):
 def _apply_inplace(X: np.ndarray, s, R, t, chunk: int = 64) -> None:
     for a in range(0, X.shape[0], chunk):
         b = min(a + chunk, X.shape[0])
-        X[a:b] = s[a:b, None, None] * np.einsum("mni,mji->mnj", X[a:b], R[a:b]) + t[a:b, None, :]
+        M = s[a:b, None, None] * R[a:b].transpose(0, 2, 1)  # x @ (s R)^T
+        X[a:b] = np.matmul(X[a:b], M) + t[a:b, None, :]
 
 
 def generalized_procrustes(X: np.ndarray, mode: str = "similarity", tol: float = 1e-9, max_iterations: int = 50

@@ -120,7 +120,6 @@ class MediaPipeDetector(Detector):
                 "bundled model): pip install --no-deps mediapipe==0.10.21 absl-py attrs flatbuffers "
                 f"'protobuf>=4.25.3,<5' (or --detector dlib) ({exc})") from None
         self._mp = mp
-        self._warm = False
         with _quiet_native_stderr():
             self._mesh = solutions.face_mesh.FaceMesh(static_image_mode=True, refine_landmarks=True, max_num_faces=1,
                                                       min_detection_confidence=min_confidence)
@@ -134,21 +133,15 @@ class MediaPipeDetector(Detector):
         return f"mediapipe {getattr(self._mp, '__version__', '?')} FaceMesh refine_landmarks"
 
     def detect(self, rgb: np.ndarray) -> Detection | None:
-        if not self._warm:  # the graphs print their start-up warnings on the first image
-            with _quiet_native_stderr():
-                blank = np.zeros((64, 64, 3), np.uint8)
-                for det in self._det:
-                    det.process(blank)
-                self._mesh.process(blank)
-            self._warm = True
         img = _rgb(rgb)
         H, W = img.shape[:2]
         score = 0.0
-        for det in self._det:
-            res = det.process(img)
-            if res.detections:
-                score = max(score, max(float(d.score[0]) for d in res.detections))
-        res = self._mesh.process(img)
+        with _quiet_native_stderr():  # the graphs warn on stderr about their own configuration
+            for det in self._det:
+                res = det.process(img)
+                if res.detections:
+                    score = max(score, max(float(d.score[0]) for d in res.detections))
+            res = self._mesh.process(img)
         if not res.multi_face_landmarks:
             return None
         lm = res.multi_face_landmarks[0].landmark
