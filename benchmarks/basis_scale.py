@@ -17,7 +17,8 @@ resident memory of the run (VmHWM), the data included (983 MB of float64 coordin
 * ``full SVD`` (baseline, same run): numpy.linalg.svd(A, full_matrices=False) of the centred data
   after the same Procrustes step, components kept to the same variance, nothing written.
 
-Reading the meshes from OBJ files is timed separately on 40 files (it scales linearly).
+Reading the meshes from OBJ files is timed separately on 40 files (it scales linearly), in one
+process and with eval.basis.load_stack's worker processes.
 """
 
 from __future__ import annotations
@@ -154,10 +155,15 @@ def time_reading(n_files: int, n: int) -> dict:
         for i in range(n_files):
             write_obj(Path(work) / f"m{i:04d}.obj", Mesh(X[i], faces))
         files = B.list_meshes(work)
-        t0 = time.perf_counter()
-        B.load_stack(files)
-        s = time.perf_counter() - t0
-    return {"files": n_files, "seconds": round(s, 2), "seconds_per_mesh": round(s / n_files, 4)}
+        out = {"files": n_files}
+        for label, workers in (("one_process", 1), ("parallel", None)):
+            t0 = time.perf_counter()
+            B.load_stack(files, workers=workers)
+            s = time.perf_counter() - t0
+            out[label] = {"seconds": round(s, 2), "seconds_per_mesh": round(s / n_files, 4)}
+        out["workers"] = min(os.cpu_count() or 1, 8)
+        out["seconds_per_mesh"] = out["parallel"]["seconds_per_mesh"]
+    return out
 
 
 def main() -> int:
@@ -196,7 +202,8 @@ def main() -> int:
             line += (f"\nfull SVD: {base['seconds']:.1f} s (SVD {base['svd_s']} s), peak {base['peak_rss_mb'] / 1024:.2f} GB,"
                      f" {base['components']} components; eigenvalues agree to "
                      f"{max(abs(a / b - 1) for a, b in zip(ours['eigenvalues_head'], base['eigenvalues_head'])):.1e}")
-        line += (f"\nreading OBJ: {reading['seconds_per_mesh'] * 1000:.0f} ms per mesh -> "
+        line += (f"\nreading OBJ: {reading['one_process']['seconds_per_mesh'] * 1000:.0f} ms per mesh in one process, "
+                 f"{reading['seconds_per_mesh'] * 1000:.0f} ms with {reading['workers']} workers -> "
                  f"~{reading['seconds_per_mesh'] * args.meshes:.0f} s for {args.meshes}")
         print(line)
     if args.out:

@@ -226,3 +226,20 @@ def test_no_procrustes_and_fixed_components(tmp_path):
     assert report["files"]["variations_rendered_with"] == "projection" and "measures" not in report
     assert (tmp_path / "x_variations.png").stat().st_size > 5000
     np.testing.assert_allclose(z["mean"], X.mean(axis=0), atol=1e-5)  # no alignment: the plain mean
+
+
+def test_parallel_reading_gives_the_same_stack_and_the_first_mismatch(tmp_path):
+    base = grid_mesh()
+    X = smooth_shapes(base, 24, seed=14)
+    write_set(tmp_path / "m", X, base)
+    files = B.list_meshes(tmp_path / "m")
+    seq, _, names = B.load_stack(files, workers=1)
+    par, _, names2 = B.load_stack(files, workers=2)
+    np.testing.assert_array_equal(seq, par)
+    assert names == names2 and len(names) == 24
+    np.testing.assert_allclose(par, X, atol=1e-5)
+    for bad in (17, 9):  # two bad meshes: the first in file order is named
+        write_obj(tmp_path / "m" / f"mesh_{bad:03d}.obj", grid_mesh(10, 10))
+    with pytest.raises(InputError) as err:
+        B.load_stack(files, workers=2)
+    assert "mesh_009.obj" in err.value.line() and "100 vertices" in err.value.line()
