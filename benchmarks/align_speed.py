@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -33,9 +32,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._machine import machine_info, write_results  # noqa: E402
 from realy_build import align as A  # noqa: E402
-from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
-from realy_build.core.transforms import Similarity, random_rotation  # noqa: E402
+from realy_build.core.mesh_io import read_obj  # noqa: E402
+from realy_build.core.transforms import random_pose  # noqa: E402
 from realy_build.data import load_template, menpo3d_data_dir  # noqa: E402
 from realy_build.landmarks import get_detector  # noqa: E402
 
@@ -47,23 +47,13 @@ def find_data() -> Path:
     return shared if (shared / "james.obj").is_file() else menpo3d_data_dir()
 
 
-def posed(data: Path, rng, folder: Path) -> tuple[Path, Similarity]:
-    T = Similarity(float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))), random_rotation(rng),
-                   rng.uniform(-500.0, 500.0, 3))
-    folder.mkdir(parents=True, exist_ok=True)
-    mesh = read_obj(data / "james.obj")
-    write_obj(folder / "james.obj", mesh.copy(T.apply(mesh.vertices)))
-    for f in ("james.obj.mtl", "james.jpg"):
-        shutil.copyfile(data / f, folder / f)
-    return folder / "james.obj", T
-
-
 def time_runs(label: str, n: int, settings: A.AlignSettings, template, detector, data: Path, work: Path,
               seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):
-        path, T = posed(data, rng, work / f"{label}-{k}")
+        T = random_pose(rng)
+        path = A.write_posed_copy(data / "james.obj", T, work / f"{label}-{k}" / "james.obj")
         t0 = time.perf_counter()
         cpu0 = time.process_time()
         try:
@@ -91,6 +81,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     args = ap.parse_args()
 
+    machine = machine_info()
     data = find_data()
     template = load_template(str(data / "template.ply"), keypoints=data / "template.ljson")
     detector = get_detector(args.detector)
@@ -121,8 +112,7 @@ def main() -> int:
     summary = {
         "benchmark": "align_speed", "scan": "menpo3d james (6,393 vertices, 12,228 triangles, textured)",
         "detector": args.detector, "shaded": args.shaded,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "load_avg_at_end": [round(x, 2) for x in os.getloadavg()]},
+        "machine": {**machine, "load_avg_at_end": [round(x, 2) for x in os.getloadavg()]},
         "calibration_s_once": round(calib_s, 1), "runs": runs, "baseline_runs": base,
         "mean_s_per_scan": round(mean_s, 2), "max_s_per_scan": max((r["seconds"] for r in ok), default=None),
         "mean_iterations": round(float(np.mean([r["iterations"] for r in ok])), 2) if ok else None,
@@ -140,9 +130,7 @@ def main() -> int:
           f"{'met' if summary['target_met'] else 'NOT met'}"
           + (f"; baseline {summary['baseline_mean_s_per_scan']:.1f} s ({summary['speedup_vs_baseline']}x)"
              if bok else ""))
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(summary, indent=1))
+    write_results(args.out, summary)
     return 0
 
 

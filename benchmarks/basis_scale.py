@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from benchmarks._machine import machine_info, write_results  # noqa: E402
 
 TARGET_S, TARGET_GB = 60.0, 4.0
 
@@ -188,8 +189,7 @@ def main() -> int:
     reading = time_reading(40, args.vertices)
     print("reading OBJ:", json.dumps(reading), flush=True)
     summary = {"benchmark": "basis_scale", "meshes": args.meshes, "vertices": args.vertices,
-               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                           "numpy": np.__version__},
+               "machine": machine_info(("numpy", "scipy")),
                "ours": ours, "baseline_full_svd": base, "obj_reading": reading,
                "target": {"seconds": TARGET_S, "peak_gb": TARGET_GB}}
     if not ours.get("failed"):
@@ -206,9 +206,7 @@ def main() -> int:
                  f"{reading['seconds_per_mesh'] * 1000:.0f} ms with {reading['workers']} workers -> "
                  f"~{reading['seconds_per_mesh'] * args.meshes:.0f} s for {args.meshes}")
         print(line)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(summary, indent=1))
+    write_results(args.out, summary)
     return 0
 
 

@@ -59,7 +59,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -71,6 +70,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._machine import machine_info, write_results  # noqa: E402
 from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
 from realy_build.render_config import load_config, parse_override  # noqa: E402
 
@@ -502,17 +502,6 @@ LEGEND = ("s/view: mean wall seconds per view (RGB + depth render + files); cpu_
 
 # ------------------------------------------------------------------------------------------ main
 
-def machine_info() -> dict:
-    model = ""
-    try:
-        model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                      if ln.startswith("model name")), "")
-    except OSError:
-        pass
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "cpu_model": model or platform.processor(), "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]}
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="smoke test: 2 views at 512x512, 256-sample reference, "
@@ -719,9 +708,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"\nno configuration reached {PSNR_MIN_DB} dB")
     print(f"total run time {total / 60:.1f} min (reference {'cached' if ref_info['cached'] else 'rendered'})")
+    write_results(args.out, summary)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(summary, indent=1, default=str))
         print(f"results -> {args.out}")
     return 0
 

@@ -75,11 +75,9 @@ relative to the repository root (exit code 2 when missing).
 from __future__ import annotations
 
 import argparse
-import importlib.metadata as md
 import json
 import multiprocessing as mp
 import os
-import platform
 import queue
 import shutil
 import sys
@@ -90,6 +88,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from benchmarks._machine import machine_info  # noqa: E402
 
 from realy_build.wrap import WRAP_STAGES, WrapOptions, _landmark_vertices, wrap, wrap_error  # noqa: E402
 
@@ -367,24 +367,6 @@ def save_mesh(d: dict, args, name: str, vertices: np.ndarray) -> None:
         print(f"wrote {path}", flush=True)
 
 
-def machine_info() -> dict:
-    model = ""
-    try:
-        model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                      if ln.startswith("model name")), "")
-    except OSError:
-        pass
-    versions = {}
-    for pkg in ("numpy", "scipy", "trimesh", "libigl", "cholespy", "rtree"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "cpu_model": model or platform.processor(), "versions": versions,
-            "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]}
-
-
 def _finite(x):
     """Strict JSON: non-finite floats (an eps of -inf, a NaN error) as strings."""
     if isinstance(x, dict):
@@ -453,7 +435,7 @@ def main(argv=None) -> int:
               "pass --realy-data DIR", file=sys.stderr)
         return 2
 
-    machine = machine_info()
+    machine = machine_info(("numpy", "scipy", "trimesh", "libigl", "cholespy", "rtree"))
     code = code_state()
     print(f"machine: {machine['cpu_count']} cpus, {machine['cpu_model']}, load {machine['load_avg_at_start']}",
           flush=True)

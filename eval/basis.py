@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from realy_build.core.errors import InputError
-from realy_build.core.mesh_io import Mesh, atomic_path, read_mesh, write_obj
+from realy_build.core.mesh_io import Mesh, atomic_path, read_mesh, staged_outputs, write_obj
 
 MESH_SUFFIXES = (".obj", ".ply")
 
@@ -664,17 +664,11 @@ def write_all(basis: Basis, out: Path, meas: dict | None, k_vis: int = 3, keypoi
               renderer: str = "auto") -> dict:
     """NAME.npz, NAME.mat, NAME_meshes/ (mean, +-3 sd), NAME_variations.png, NAME_report.json and
     NAME_measures.png beside ``out``: written into a hidden staging folder, then moved into place."""
-    import shutil
-
     out = Path(out)
     if out.suffix != ".npz":
         out = out.with_suffix(".npz")
-    out.parent.mkdir(parents=True, exist_ok=True)
     name = out.stem
-    stage = out.parent / f".{name}.partial-{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
-    try:
+    with staged_outputs(out.parent, name) as stage:
         save_npz(basis, stage / f"{name}.npz")
         save_mat(basis, stage / f"{name}.mat")
         meshes = write_variation_meshes(basis, stage / f"{name}_meshes", k_vis)
@@ -692,20 +686,7 @@ def write_all(basis: Basis, out: Path, meas: dict | None, k_vis: int = 3, keypoi
             plot_measures(meas, stage / f"{name}_measures.png")
             report["files"]["measures_png"] = f"{name}_measures.png"
         (stage / f"{name}_report.json").write_text(json.dumps(report, indent=1))
-        for item in sorted(stage.iterdir()):
-            dest = out.parent / item.name
-            if item.is_dir() and dest.exists():
-                shutil.rmtree(dest)
-            os.replace(item, dest)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
     return report
-
-
-def peak_rss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 __all__ = ["Basis", "Fit", "build_basis", "fit", "generalized_procrustes", "pca_from_centred", "measures",

@@ -35,20 +35,18 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .core.camera import Camera, intrinsics, look_at
-from .core.errors import InputError
+from .core.errors import InputError, SubjectError
 from .core.geometry import SurfaceQuery, barycentric_weights
 from .core.keypoints import BarycentricKeypoints
-from .core.mesh_io import Mesh, read_mesh, write_obj
+from .core.mesh_io import Mesh, copy_material, read_mesh, staged_outputs, write_obj, write_text_atomic
 from .core.transforms import Similarity, rotation_angle_deg, umeyama
 from .landmarks import Detection, Detector, DetectorUnavailable, draw, get_detector
 from .template_masks import face_frame
@@ -56,17 +54,8 @@ from .template_masks import face_frame
 CALIBRATION_VERSION = 2
 
 
-class AlignmentError(RuntimeError):
+class AlignmentError(SubjectError, RuntimeError):
     """The alignment did not succeed for this subject (no face, no convergence, implausible fit)."""
-
-    def __init__(self, problem: str, path=None, subject: str | None = None):
-        self.problem, self.path, self.subject = problem, path, subject
-        super().__init__(self.line())
-
-    def line(self) -> str:
-        parts = [p for p in (f"subject {self.subject}" if self.subject else None, str(self.path) if self.path else None)
-                 if p]
-        return (": ".join(parts) + ": " if parts else "") + self.problem
 
 
 @dataclass
@@ -278,7 +267,7 @@ def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=N
     """The detector's points on the template: render the template (shaded) with the template
     camera and four views 8 degrees around it, detect, lift onto the template, average the five
     liftings and put the mean back on the surface. Cached per template and detector version."""
-    from .data import _cache_dir
+    from .data import _cache_dir, keypoints_on_surface
 
     key = _template_hash(template.mesh, template.keypoints)
     cache = _cache_dir(cache_dir) / "calibration" / f"{detector.name}-{key}-v{CALIBRATION_VERSION}.json"
@@ -308,17 +297,11 @@ def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=N
     if not lifts:
         raise AlignmentError(f"{detector.name} finds no face on the template's own render: calibration impossible "
                              "(give a mapping with --calibration)", template.mesh.path, f"template {template.name}")
-    mean = np.mean(lifts, axis=0)
-    cp = query.closest(mean)
-    w = np.clip(query.barycentric(cp), 0, 1)
-    w /= w.sum(1, keepdims=True)
-    kdef = BarycentricKeypoints(cp.faces, w)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_name(cache.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"detector": detector.name, "detector_version": detector.version(),
-                               "template": template.name, "template_hash": key, "views": len(lifts),
-                               "faces": kdef.triangles.tolist(), "bary": np.round(kdef.weights, 8).tolist()}))
-    os.replace(tmp, cache)
+    kdef = keypoints_on_surface(template.mesh, np.mean(lifts, axis=0))
+    write_text_atomic(cache, json.dumps({"detector": detector.name, "detector_version": detector.version(),
+                                         "template": template.name, "template_hash": key, "views": len(lifts),
+                                         "faces": kdef.triangles.tolist(),
+                                         "bary": np.round(kdef.weights, 8).tolist()}))
     return kdef, f"calibration {cache} ({len(lifts)} views)"
 
 
@@ -405,14 +388,15 @@ class AlignResult:
     renders: int
     seconds: float
     detector_version: str
-    extra: dict = field(default_factory=dict)
 
 
 def _template_mm_per_unit(template) -> tuple[float, str]:
     if template.units_mm:
         return float(template.units_mm), "template"
-    eye = float(np.linalg.norm(template.keypoints[45] - template.keypoints[36]))
-    return 93.0 / eye, "estimated: outer eye corners (iBUG 36-45) taken as 93 mm apart"
+    from .synth import OUTER_EYE_DISTANCE_MM, mm_per_unit_from_keypoints
+
+    return (mm_per_unit_from_keypoints(template.keypoints),
+            f"estimated: outer eye corners (iBUG 36-45) taken as {OUTER_EYE_DISTANCE_MM:g} mm apart")
 
 
 def align_scan(scan: Mesh, scan_path: str | Path | None, template, settings: AlignSettings | None = None,
@@ -432,13 +416,12 @@ def align_scan(scan: Mesh, scan_path: str | Path | None, template, settings: Ali
     try:
         targets = template_targets(template, detector, settings, calibration, cache_dir, log)
         tcam = template_camera(template.keypoints, settings)
-        t_mm, _ = _template_mm_per_unit(template)
         query = SurfaceQuery(scan.vertices, scan.faces)
         scene = PreviewScene(scan, scan_path, _render_cfg(settings, settings.resolution), shaded=settings.shaded,
                              subject=subject)
         try:
             return _loop(scan, scan_path, template, settings, init_landmarks, detector, targets, tcam, query, scene,
-                         subject, log, t_start, t_mm)
+                         subject, log, t_start)
         finally:
             scene.close()
     finally:
@@ -462,17 +445,22 @@ def _check_scan(scan: Mesh, path, subject: str, settings: AlignSettings) -> None
                          "its colours (or use --shaded to detect on a shaded render)", path, subject)
 
 
-def _start(scan, scan_path, template, settings, init_landmarks, detector, targets, query, scene, subject, log,
-           t_mm):
+def check_init_landmarks(landmarks, template, path, subject: str) -> np.ndarray:
+    """The scan's own landmarks as (k, 3) with k = 68 or the template's keypoint count, finite."""
+    lm = np.asarray(landmarks, dtype=np.float64)
+    n_t = template.keypoints.shape[0]
+    if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] not in (68, n_t):
+        raise InputError(f"wrong landmark count: {lm.shape[0] if lm.ndim == 2 else lm.shape} given, the "
+                         f"template has {n_t} keypoints (68 or {n_t} x 3 expected)", path, subject)
+    if not np.isfinite(lm).all():
+        raise InputError("non-finite landmark coordinates", path, subject)
+    return lm
+
+
+def _start(scan, scan_path, template, settings, init_landmarks, detector, targets, query, scene, subject):
     """The first transform: from given landmarks, else the best candidate view."""
     if init_landmarks is not None:
-        lm = np.asarray(init_landmarks, dtype=np.float64)
-        n_t = template.keypoints.shape[0]
-        if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] not in (68, n_t):
-            raise InputError(f"wrong landmark count: {lm.shape[0] if lm.ndim == 2 else lm.shape} given, the "
-                             f"template has {n_t} keypoints (68 or {n_t} x 3 expected)", None, subject)
-        if not np.isfinite(lm).all():
-            raise InputError("the initial landmarks have non-finite values", None, subject)
+        lm = check_init_landmarks(init_landmarks, template, None, subject)
         n = lm.shape[0]
         T = umeyama(lm, template.keypoints[:n], with_scale=True)
         return T, {"kind": "landmarks", "points": n}
@@ -498,9 +486,8 @@ def _start(scan, scan_path, template, settings, init_landmarks, detector, target
 
 
 def _loop(scan, scan_path, template, settings, init_landmarks, detector, targets, tcam, query, scene, subject, log,
-          t_start, t_mm) -> AlignResult:
-    T, start = _start(scan, scan_path, template, settings, init_landmarks, detector, targets, query, scene, subject,
-                      log, t_mm)
+          t_start) -> AlignResult:
+    T, start = _start(scan, scan_path, template, settings, init_landmarks, detector, targets, query, scene, subject)
     log(f"start ({start['kind']}): scale {T.scale:.6g} ({scene.renders} renders, {scene.render_seconds:.1f} s)")
     centre = tcam.centre
     iters: list[Iteration] = []
@@ -559,24 +546,15 @@ def _loop(scan, scan_path, template, settings, init_landmarks, detector, targets
 
 # ------------------------------------------------------------------------------------- outputs
 
-def _copy_material(scan_path: Path, mesh: Mesh, dst: Path) -> str | None:
-    """Copy the scan's MTL (as ``aligned.mtl``) and the images it names into ``dst``."""
-    if not mesh.mtllib:
-        return None
-    src_mtl = scan_path.parent / mesh.mtllib
-    if not src_mtl.is_file():
-        raise InputError(f"material library {mesh.mtllib!r} not found", src_mtl)
-    out = []
-    for line in src_mtl.read_text(errors="replace").splitlines():
-        toks = line.strip().split()
-        if toks and toks[0].lower().startswith("map_") and len(toks) >= 2:
-            img = src_mtl.parent / toks[-1]
-            if img.is_file():
-                shutil.copyfile(img, dst / img.name)
-                line = " ".join(toks[:-1] + [img.name])
-        out.append(line)
-    (dst / "aligned.mtl").write_text("\n".join(out) + "\n")
-    return "aligned.mtl"
+def write_posed_copy(src_path: str | Path, T: Similarity, dst_path: str | Path) -> Path:
+    """A copy of an OBJ (with its material and texture) moved by T: a "raw scan" in a known pose."""
+    src_path, dst_path = Path(src_path), Path(dst_path)
+    dst_path.parent.mkdir(parents=True, exist_ok=True)
+    mesh = read_mesh(src_path)
+    posed = mesh.copy(T.apply(mesh.vertices))
+    posed.mtllib = copy_material(src_path, mesh, dst_path.parent, mesh.mtllib) if mesh.mtllib else None
+    write_obj(dst_path, posed)
+    return dst_path
 
 
 def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, out_dir: Path, settings: AlignSettings,
@@ -585,15 +563,11 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
     into a staging folder and moved into ``out_dir`` only when all are complete."""
     from .core import png
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stage = out_dir / f".align-partial-{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
-    try:
+    with staged_outputs(out_dir, "align") as stage:
         T = result.transform
         aligned = scan.copy(T.apply(scan.vertices))
-        aligned.mtllib = _copy_material(scan_path, scan, stage) if scan_path.suffix.lower() == ".obj" else None
+        aligned.mtllib = (copy_material(scan_path, scan, stage, "aligned.mtl") if scan_path.suffix.lower() == ".obj"
+                          else None)
         write_obj(stage / "aligned.obj", aligned)
         used = result.targets.use & result.inliers
         png.write_png(stage / "frontal.png", draw(result.image, result.detection, used))
@@ -622,10 +596,6 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
             "landmark_bary": np.round(result.lifted.bary, 6).tolist(),
         }
         (stage / "alignment.json").write_text(json.dumps(doc, indent=1))
-        for f in sorted(stage.iterdir()):
-            os.replace(f, out_dir / f.name)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
     return doc
 
 
@@ -648,12 +618,7 @@ def run(scan_path: str | Path, template, out_dir: str | Path, settings: AlignSet
             init = read_ljson(p, subject)
         else:
             init = read_points(p, subject)
-        n_t = template.keypoints.shape[0]
-        if init.shape[0] not in (68, n_t):
-            raise InputError(f"wrong landmark count: {init.shape[0]} (the template has {n_t}; 68 or {n_t} expected)",
-                             p, subject)
-        if not np.isfinite(init).all():
-            raise InputError("non-finite landmark coordinates", p, subject)
+        init = check_init_landmarks(init, template, p, subject)
     result = align_scan(scan, scan_path, template, settings, init, calibration, detector, subject, log)
     return write_outputs(result, scan, scan_path, template, Path(out_dir), settings, subject)
 

@@ -427,14 +427,12 @@ def _align_sample(args: argparse.Namespace, out: Path):
     the menpo3d template from scratch (automatic start, MediaPipe). Returns (alignment document,
     applied similarity) or None when the alignment could not run or failed."""
     import importlib.util
-    import shutil
 
     import numpy as np
 
-    from .align import AlignmentError, AlignSettings, run
-    from .core.mesh_io import write_obj
-    from .core.transforms import Similarity, random_rotation
-    from .data import load_template, menpo3d_data_dir, read_mesh
+    from .align import AlignmentError, AlignSettings, run, write_posed_copy
+    from .core.transforms import random_pose
+    from .data import load_template, menpo3d_data_dir
     from .landmarks import DetectorUnavailable
 
     print("\n== aligning the sample scan james from a random pose (render -> detect -> lift -> solve)", flush=True)
@@ -443,18 +441,12 @@ def _align_sample(args: argparse.Namespace, out: Path):
         return None
     folder = menpo3d_data_dir()
     rng = np.random.default_rng([args.seed, 5])
-    applied = Similarity(float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))), random_rotation(rng),
-                         rng.uniform(-500.0, 500.0, 3))
-    raw_dir = out / "align" / "raw"
-    raw_dir.mkdir(parents=True, exist_ok=True)
-    james = read_mesh(folder / "james.obj", "james")
-    write_obj(raw_dir / "james.obj", james.copy(applied.apply(james.vertices)))
-    for f in ("james.obj.mtl", "james.jpg"):
-        shutil.copyfile(folder / f, raw_dir / f)
+    applied = random_pose(rng)
+    raw = write_posed_copy(folder / "james.obj", applied, out / "align" / "raw" / "james.obj")
     settings = AlignSettings(scan_unit_mm=1.0 / applied.scale)  # james is in mm; the raw copy is scaled
     log = (lambda msg: None) if args.quiet else (lambda msg: print(f"align james: {msg}", flush=True))
     try:
-        doc = run(raw_dir / "james.obj", load_template("menpo3d"), out / "align" / "james", settings, None, None,
+        doc = run(raw, load_template("menpo3d"), out / "align" / "james", settings, None, None,
                   "james", log)
     except (DetectorUnavailable, AlignmentError, InputError) as exc:
         line = exc.line() if hasattr(exc, "line") else str(exc)

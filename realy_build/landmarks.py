@@ -215,14 +215,6 @@ def get_detector(name: str) -> Detector:
     raise ValueError(f"unknown detector {name!r} (choose from {', '.join(DETECTORS)})")
 
 
-def available(name: str) -> bool:
-    try:
-        get_detector(name).close()
-        return True
-    except DetectorUnavailable:
-        return False
-
-
 def draw(rgb: np.ndarray, det: Detection, used: np.ndarray | None = None) -> np.ndarray:
     """A copy of the image with the landmarks drawn (green: used in the solve, red: rejected)."""
     import cv2

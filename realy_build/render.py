@@ -419,6 +419,24 @@ def _render_depth(bpy, scene, path: Path) -> np.ndarray:
     return np.where(np.isfinite(z) & (z < BACKGROUND_Z), z, 0.0).astype(np.float32)
 
 
+def _new_scene(bpy, cfg: dict, mesh: Mesh, texture: Path | None, vertex_colors: bool, subject: str, warn):
+    """A fresh Cycles scene with the mesh and a camera: (scene, camera object, denoising on)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    denoise = _configure(bpy, cfg, warn)
+    _add_mesh_object(bpy, "scan", mesh, _material(bpy, "skin", cfg, texture, vertex_colors, subject))
+    cam_obj = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+    scene.collection.objects.link(cam_obj)
+    scene.camera = cam_obj
+    return scene, cam_obj, denoise
+
+
+def _set_clipping(cam_obj, dist: float, extent: float) -> None:
+    """Clip planes around a mesh of size ``extent`` seen from ``dist``."""
+    cam_obj.data.clip_start = max(dist - extent * 2, dist * 0.01)
+    cam_obj.data.clip_end = dist + extent * 4
+
+
 def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | str = "realy", seed: int = 0, *,
                    subject: str | None = None, markers: list[tuple] | None = None, quiet: bool = False) -> dict:
     """Render every view of one mesh in the running Blender session; returns the manifest.
@@ -448,25 +466,15 @@ def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | st
         warn("no texture or vertex colours: rendering with a plain skin-like material")
     views = plan_views(mesh, cfg, seed)
 
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    scene = bpy.context.scene
-    denoise = _configure(bpy, cfg, warn)
-    _add_mesh_object(bpy, "scan", mesh, _material(bpy, "skin", cfg, texture, mesh.vertex_colors is not None,
-                                                          subject))
+    scene, cam_obj, denoise = _new_scene(bpy, cfg, mesh, texture, mesh.vertex_colors is not None, subject, warn)
     for i, (xyz, radius, rgb) in enumerate(markers or []):
         bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=radius, location=tuple(xyz))
         marker = bpy.context.active_object
         marker.data.materials.append(_emission_material(bpy, f"marker_{i}", rgb, 4.0))
         for ray in ("diffuse", "glossy", "transmission", "volume_scatter", "shadow"):
             setattr(marker, f"visible_{ray}", False)  # seen by the camera only: no glow, no shadow
-    cam_data = bpy.data.cameras.new("camera")
-    cam_obj = bpy.data.objects.new("camera", cam_data)
-    scene.collection.objects.link(cam_obj)
-    scene.camera = cam_obj
-    dist = float(np.linalg.norm(views[0]["camera"].centre - views[0]["target"]))
-    extent = float(np.ptp(mesh.vertices, axis=0).max())
-    cam_data.clip_start = max(dist - extent * 2, dist * 0.01)
-    cam_data.clip_end = dist + extent * 4
+    _set_clipping(cam_obj, float(np.linalg.norm(views[0]["camera"].centre - views[0]["target"])),
+                  float(np.ptp(mesh.vertices, axis=0).max()))
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
@@ -546,15 +554,8 @@ class PreviewScene:
         texture = None
         if not shaded and mesh_path is not None and Path(mesh_path).suffix.lower() == ".obj":
             texture = _texture_path(mesh, Path(mesh_path), self.subject)
-        self.textured = texture is not None
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        self.scene = bpy.context.scene
-        _configure(bpy, self.cfg, self.warn)
-        _add_mesh_object(bpy, "scan", mesh, _material(bpy, "skin", self.cfg, texture,
-                                                          mesh.vertex_colors is not None and not shaded, self.subject))
-        self.cam_obj = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
-        self.scene.collection.objects.link(self.cam_obj)
-        self.scene.camera = self.cam_obj
+        self.scene, self.cam_obj, _ = _new_scene(bpy, self.cfg, mesh, texture,
+                                                 mesh.vertex_colors is not None and not shaded, self.subject, self.warn)
         v = mesh.vertices
         self.centre = (v.min(axis=0) + v.max(axis=0)) / 2
         self.extent = float(np.ptp(v, axis=0).max())
@@ -574,9 +575,7 @@ class PreviewScene:
         if denoise is not None:
             cyc.use_denoising = bool(denoise) and keep[1]
         cam = _set_camera(bpy, self.cam_obj, camera)
-        dist = float(np.linalg.norm(cam.centre - self.centre))
-        self.cam_obj.data.clip_start = max(dist - self.extent * 2, dist * 0.01)
-        self.cam_obj.data.clip_end = dist + self.extent * 4
+        _set_clipping(self.cam_obj, float(np.linalg.norm(cam.centre - self.centre)), self.extent)
         lcfg = {"direction_jitter_deg": 0.0, "power_jitter": 0.0}
         rng = np.random.default_rng(0)
         self.lights = _set_lights(bpy, _light_setup(rng, "preview", self.preset, cam, self.centre, lcfg), self.lights)

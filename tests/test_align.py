@@ -27,7 +27,7 @@ from realy_build.core.camera import intrinsics, look_at
 from realy_build.core.errors import InputError
 from realy_build.core.geometry import SurfaceQuery
 from realy_build.core.mesh_io import Mesh, read_obj, write_obj
-from realy_build.core.transforms import Similarity, random_rotation, rotation_angle_deg, umeyama
+from realy_build.core.transforms import Similarity, random_pose, random_rotation, rotation_angle_deg, umeyama
 
 
 
@@ -65,27 +65,14 @@ def reference(james, template):
     return umeyama(james[1], template.keypoints[:68], with_scale=True)
 
 
-def _posed_copy(menpo_dir: Path, mesh: Mesh, T: Similarity, folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    write_obj(folder / "james.obj", mesh.copy(T.apply(mesh.vertices)))
-    for f in ("james.obj.mtl", "james.jpg"):
-        shutil.copyfile(menpo_dir / f, folder / f)
-    return folder / "james.obj"
-
-
-def _random_similarity(rng) -> Similarity:
-    s = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
-    return Similarity(s, random_rotation(rng), rng.uniform(-500.0, 500.0, 3))
-
-
 def _pose_study(menpo_dir, james, template, reference, tmp_path, n: int, settings: A.AlignSettings, seed: int):
     """Align ``n`` randomly posed copies of james; returns per-run figures and the spread."""
-    mesh, gt = james
+    _, gt = james
     rng = np.random.default_rng(seed)
     runs, failures, composites = [], [], []
     for k in range(n):
-        T_app = _random_similarity(rng)
-        path = _posed_copy(menpo_dir, mesh, T_app, tmp_path / f"pose{k:02d}")
+        T_app = random_pose(rng)
+        path = A.write_posed_copy(menpo_dir / "james.obj", T_app, tmp_path / f"pose{k:02d}" / "james.obj")
         try:
             res = A.align_scan(read_obj(path), path, template, settings, subject=f"james-{k:02d}")
         except A.AlignmentError as exc:
@@ -140,7 +127,7 @@ def test_camera_in_scan_sees_the_scan_as_the_template_camera_sees_it_aligned():
     rng = np.random.default_rng(5)
     K = intrinsics(1250.0, 1250.0, 255.5, 255.5)
     tcam = look_at(K, 512, 512, np.array([0.0, 0.0, 900.0]), np.zeros(3), np.array([0.0, 1.0, 0.0]))
-    T = _random_similarity(rng)  # scan -> template
+    T = random_pose(rng)  # scan -> template
     x = rng.normal(size=(50, 3)) * 40
     scan_pts = T.inverse().apply(x)
     uv_t, z_t = tcam.project(x)
@@ -357,9 +344,9 @@ def test_james_from_random_poses_with_dlib(menpo_dir, james, template, reference
 @pytest.mark.slow
 def test_init_landmarks_start_reaches_the_same_alignment(menpo_dir, james, template, reference, tmp_path):
     """Starting from the scan's own (here: ground-truth) landmarks instead of the automatic start."""
-    mesh, gt = james
-    T_app = _random_similarity(np.random.default_rng(30))
-    path = _posed_copy(menpo_dir, mesh, T_app, tmp_path / "posed")
+    _, gt = james
+    T_app = random_pose(np.random.default_rng(30))
+    path = A.write_posed_copy(menpo_dir / "james.obj", T_app, tmp_path / "posed" / "james.obj")
     auto = A.align_scan(read_obj(path), path, template, A.AlignSettings())
     given = A.align_scan(read_obj(path), path, template, A.AlignSettings(), init_landmarks=T_app.apply(gt))
     assert given.start["kind"] == "landmarks" and auto.start["kind"] == "automatic"
@@ -415,11 +402,11 @@ def test_synthetic_subjects_recover_their_known_transform(tmp_path):
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_cli_writes_the_contract_and_leaves_the_input_alone(menpo_dir, james, tmp_path):
+def test_cli_writes_the_contract_and_leaves_the_input_alone(menpo_dir, tmp_path):
     from realy_build.cli import main
 
-    mesh, gt = james
-    path = _posed_copy(menpo_dir, mesh, _random_similarity(np.random.default_rng(31)), tmp_path / "in")
+    path = A.write_posed_copy(menpo_dir / "james.obj", random_pose(np.random.default_rng(31)),
+                              tmp_path / "in" / "james.obj")
     before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in path.parent.iterdir()}
     bad = tmp_path / "in" / "flat.obj"
     bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")

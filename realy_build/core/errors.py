@@ -10,8 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 
-class InputError(ValueError):
-    """Bad input data: a file that is missing, malformed or inconsistent."""
+class SubjectError(Exception):
+    """A problem with one subject, as one line: ``subject ID: FILE: problem`` (parts optional)."""
 
     def __init__(self, problem: str, path: str | Path | None = None, subject: str | None = None):
         self.problem = " ".join(str(problem).split())  # always one line
@@ -28,9 +28,13 @@ class InputError(ValueError):
         parts.append(self.problem)
         return ": ".join(parts)
 
+    def __str__(self) -> str:  # pragma: no cover - trivial
+        return self.line()
+
+
+class InputError(SubjectError, ValueError):
+    """Bad input data: a file that is missing, malformed or inconsistent."""
+
     def with_subject(self, subject: str) -> "InputError":
         """The same error with the subject filled in (keeps an existing one)."""
         return InputError(self.problem, self.path, self.subject if self.subject is not None else subject)
-
-    def __str__(self) -> str:  # pragma: no cover - trivial
-        return self.line()

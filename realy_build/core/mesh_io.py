@@ -276,6 +276,53 @@ def atomic_path(path: str | Path):
         raise
 
 
+@contextlib.contextmanager
+def staged_outputs(out_dir: str | Path, tag: str):
+    """Yield a hidden staging folder inside ``out_dir``; when the block succeeds, move everything in
+    it into ``out_dir`` (replacing files and folders of the same names). The stage is always removed,
+    so a failure leaves nothing half-written."""
+    import shutil
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stage = out_dir / f".{tag}.partial-{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir()
+    try:
+        yield stage
+        for item in sorted(stage.iterdir()):
+            dest = out_dir / item.name
+            if item.is_dir() and dest.is_dir():
+                shutil.rmtree(dest)
+            os.replace(item, dest)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def copy_material(obj_path: str | Path, mesh: Mesh, dst_dir: str | Path, mtl_name: str) -> str | None:
+    """Copy an OBJ's material library (as ``dst_dir/mtl_name``) and the images its ``map_*`` lines
+    name into ``dst_dir``, those lines pointing at the copies; returns ``mtl_name`` (None without one)."""
+    import shutil
+
+    if not mesh.mtllib:
+        return None
+    obj_path, dst_dir = Path(obj_path), Path(dst_dir)
+    src_mtl = obj_path.parent / mesh.mtllib
+    if not src_mtl.is_file():
+        raise InputError(f"material library {mesh.mtllib!r} not found", src_mtl)
+    out = []
+    for line in src_mtl.read_text(errors="replace").splitlines():
+        toks = line.strip().split()
+        if toks and toks[0].lower().startswith("map_") and len(toks) >= 2:
+            img = src_mtl.parent / toks[-1]
+            if img.is_file():
+                shutil.copyfile(img, dst_dir / img.name)
+                line = " ".join(toks[:-1] + [img.name])
+        out.append(line)
+    (dst_dir / mtl_name).write_text("\n".join(out) + "\n")
+    return mtl_name
+
+
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")

@@ -125,3 +125,11 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
         [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
         [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
     ])
+
+
+def random_pose(rng: np.random.Generator, scale_range: tuple[float, float] = (0.5, 2.0),
+                translation: float = 500.0) -> Similarity:
+    """A random similarity for pose-invariance studies: scale log-uniform in ``scale_range``,
+    rotation uniform over SO(3), translation uniform in the cube [-translation, translation]^3."""
+    s = float(np.exp(rng.uniform(np.log(scale_range[0]), np.log(scale_range[1]))))
+    return Similarity(s, random_rotation(rng), rng.uniform(-translation, translation, 3))
