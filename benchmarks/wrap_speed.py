@@ -16,8 +16,8 @@ What it measures, in one run:
    line 1, mm per unit). Template masks: ``WORK/bench/template_masks``; the facial region is
    ``realy_build.cli._facial_faces`` with the wrap stage's default 12 mm margin, as ``realy-build wrap``.
    The bench folder is reused by later runs with the same options (``--fresh`` rebuilds it).
-2. Ours: ``realy_build.wrap.wrap`` (schedule ``WRAP_STAGES``, 8 stages x 4 steps), wall clock
-   with the inputs already in memory; it includes the spike removal and its own wrap-error
+2. Ours: ``realy_build.wrap.wrap`` (its thin-plate pre-warp, then the schedule ``WRAP_STAGES``,
+   5 stages x 5 steps), wall clock with the inputs already in memory; it includes the spike removal and its own wrap-error
    computation. Run ``--repeat`` times (default 2); ``seconds`` is their mean.
 3. Baseline: ``trimesh.registration.nricp_amberg`` (Amberg's optimal-step NICP with a fresh
    ``scipy.sparse.linalg.spsolve`` each iteration), whole template as the source, the scan mesh as
@@ -25,10 +25,10 @@ What it measures, in one run:
    Same coordinates as wrap.py (centred on the template's bounding box and divided by its diagonal,
    mapped back afterwards), same landmarks (template vertex = the keypoint triangle's corner with the
    largest barycentric weight, as wrap.py's ``_landmark_vertices``, with the same noisy targets),
-   ``distance_threshold`` = wrap.py's 10 mm rejection distance, gamma = 1, and 8 stages
+   ``distance_threshold`` = wrap.py's 10 mm rejection distance, gamma = 1, and the same stages
    ``[stiffness, landmark weight, normal weight, max iterations]`` with WRAP_STAGES' landmark
    weights and max iterations, the normal weight ``--baseline-normal-weight`` (0.5, trimesh's
-   default) and ``eps`` = ``--baseline-eps`` (default -inf: every stage runs its 4 iterations, 32 in
+   default) and ``eps`` = ``--baseline-eps`` (default -inf: every stage runs its 5 iterations, 25 in
    all, as ours does; ``--baseline-eps=0`` ends a stage as soon as trimesh's weighted error stops
    decreasing, 25-28 iterations here). Stiffness, two variants (``--baseline-variants``):
 

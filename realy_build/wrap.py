@@ -4,6 +4,17 @@ The paper (supplementary, "Retopologizing the Aligned Scans"): the template's fa
 deformed onto the aligned scan S_H by non-rigid ICP with a smoothness and a landmark term, then
 spikes from noisy scan areas are removed by Laplacian editing. Here:
 
+0. **Landmarks and pre-warp.** Scan landmarks within ``landmark_projection_mm`` of the scan are
+   moved onto it (3D landmarks belong on the surface; the normal part of their noise would pull
+   the template off it, and keypoints carried back to the scan by closest point would then
+   disagree with S_L's); one that lands on the edge of a hole or of the scan is dropped (a keypoint
+   pulled to a nostril's rim drags the nostril's cavity faces over the skin, and the mask transfer
+   then cuts that skin away). The template is then warped by a smoothing thin-plate spline from its
+   keypoints to the landmarks, and the spline's own keypoints, projected onto the scan, become the
+   landmark targets (denoised landmarks). The distance term cannot see sliding along the surface,
+   so this smooth landmark-driven placement is what fixes the template tangentially: on the
+   synthetic subjects it halves the sliding with exact landmarks and lifts the mouth's mask
+   transfer from IoU 0.93 to >= 0.95 (BENCHMARKS.md, "Wrapping").
 1. **NICP** (:func:`realy_build.core.nicp.nicp`, Amberg's per-vertex affine form, the schedule
    :data:`WRAP_STAGES` as data) on a copy normalised to unit size, so the stiffness values do not
    depend on the scan's units. Only template vertices of the facial region get data terms; the
@@ -43,14 +54,14 @@ from .core.nicp import NicpStage, nicp
 from .core.sparse_solve import solve_spd
 
 # Stiffness from stiff to supple (Amberg et al.: alpha from large to small), for a mesh normalised to
-# unit bounding-box diagonal. The landmark weight stays at 10 throughout: the distance term only
-# pulls along the normal, so between landmarks the template may slide along the scan; on the
-# synthetic subjects (tests/test_wrap.py) a landmark weight decaying to 0 left 0.45-0.67 mm of
-# such sliding with exact landmarks, a constant 10 left 0.25-0.33 mm (and 0.42-0.49 mm with 1 mm
-# landmark noise, still less than the decaying weight's).
+# unit bounding-box diagonal, after the thin-plate pre-warp has placed the template by the landmarks.
+# The landmark weight stays at 10 throughout: the distance term only pulls along the normal, so
+# between landmarks the template may slide along the scan. Every stage takes its 5 steps
+# (epsilon ~ 0): after the pre-warp each step changes X by less than Amberg's usual epsilon while the
+# fit still improves (with epsilon 1e-3 every stage stopped after one step, wrap error 0.15 mm).
+# Measured on tests/test_wrap.py's subjects (BENCHMARKS.md, "Wrapping").
 WRAP_STAGES: tuple[NicpStage, ...] = tuple(
-    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-3, max_steps=4)
-    for a in (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5))
+    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=5) for a in (10.0, 5.0, 2.0, 1.0, 0.5))
 
 
 @dataclass(frozen=True)
@@ -63,6 +74,16 @@ class WrapOptions:
     spike_threshold: float = 0.5  # Laplacian deviation from the template, in mean edge lengths
     spike_rings: int = 2
     flag_threshold_mm: float = 0.2
+    # landmarks: moved onto the scan when within landmark_projection_mm of it (farther: beyond its
+    # edge, kept as given); dropped when that lands on the edge of a hole or of the scan
+    project_landmarks: bool = True
+    drop_edge_landmarks: bool = True
+    # thin-plate pre-warp of the template by the landmarks (smoothing in the normalised frame); the
+    # smoothed spline's keypoints, projected onto the scan, become the landmark targets
+    prewarp: bool = True
+    prewarp_smoothing: float = 3e-3
+    denoise_landmarks: bool = True
+    landmark_projection_mm: float = 3.0
 
 
 @dataclass
@@ -219,6 +240,27 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     lmk_vertices = _landmark_vertices(template, template_keypoint_def, template_keypoints)[ok]
 
     target = _ScanTarget(sv, scan.faces)
+    mm = size * options.mm_per_unit  # millimetres per normalised unit
+    landmark_info = {"given": int(ok.sum()), "projected_mean_mm": 0.0, "dropped_at_scan_edge": []}
+    if options.project_landmarks:
+        lm, edge, offsets = _landmarks_on_scan(target, lm, options.landmark_projection_mm / mm)
+        landmark_info["projected_mean_mm"] = float(offsets.mean() * mm) if offsets.size else 0.0
+        if options.drop_edge_landmarks and edge.any():
+            rows = np.flatnonzero(ok)[edge]
+            landmark_info["dropped_at_scan_edge"] = rows.tolist()
+            warn(f"{rows.size} scan landmark(s) lie on the edge of a hole or of the scan (rows {rows.tolist()[:10]}): "
+                 "wrapping without them")
+            ok = ok.copy()
+            ok[rows] = False
+            lm, lmk_vertices = lm[~edge], lmk_vertices[~edge]
+            if ok.sum() < 7:
+                raise InputError(f"only {int(ok.sum())} scan landmarks left on the scan (at least 7 needed)",
+                                 landmarks_path, subject)
+    if options.prewarp:
+        src = (np.asarray(template_keypoints, dtype=np.float64)[ok] - centre) / size
+        tv, fitted_kp = thin_plate_warp(src, lm, [tv, src], options.prewarp_smoothing)
+        if options.denoise_landmarks:
+            lm = _landmarks_on_scan(target, fitted_kp, options.landmark_projection_mm / mm)[0]
     flipped = _orientation_check(tv, template.faces, lmk_vertices, target, lm)
     if flipped:
         warn("the scan's triangles face inwards (flipped normals): the normal test uses them reversed")
@@ -239,7 +281,8 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         return good
 
     res = nicp(tv, template.faces, target, list(options.stages), landmark_indices=lmk_vertices, landmark_targets=lm,
-               reject_factor=np.inf, reject_min_distance=np.inf, incremental=False, correspondence_filter=keep)
+               reject_factor=np.inf, reject_min_distance=np.inf, incremental=False, correspondence_filter=keep,
+               solve_increment=True)
     fitted = res.vertices * size + centre
     cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
                                     options.spike_rings)
@@ -251,6 +294,8 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         "flagged": bool(not np.isfinite(err["wrap_error_mm"]) or err["wrap_error_mm"] > options.flag_threshold_mm),
         "flag_threshold_mm": options.flag_threshold_mm,
         "landmark_error_mm": {"mean": float(lmk_err.mean()), "max": float(lmk_err.max()), "n": int(ok.sum())},
+        "landmarks": landmark_info, "prewarp": {"thin_plate": options.prewarp, "smoothing": options.prewarp_smoothing,
+                                                "denoised_landmarks": options.prewarp and options.denoise_landmarks},
         "nicp": {"steps": res.steps, "factorizations": res.n_factorizations, "cg_iterations": res.n_cg_iterations,
                  "mean_residual_per_step_mm": residuals,
                  "correspondences_per_step": counts, "stages": [asdict(s) for s in options.stages]},
@@ -259,6 +304,35 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return WrapResult(retopo, report)
+
+
+def _landmarks_on_scan(target: _ScanTarget, lm: np.ndarray, max_distance: float):
+    """Landmarks within ``max_distance`` of the scan moved onto it (farther ones are beyond its edge,
+    a jaw point on a face-only scan, and stay); also which moved ones landed on a triangle at the
+    scan's edge (a hole, the rim) and how far each moved."""
+    on = target.query.closest(lm)
+    near = on.distances <= max_distance
+    return (np.where(near[:, None], on.points, lm), near & target.boundary_face[on.faces],
+            on.distances[near])
+
+
+def thin_plate_warp(src: np.ndarray, dst: np.ndarray, points: list[np.ndarray], smoothing: float = 0.0
+                    ) -> list[np.ndarray]:
+    """The 3D thin-plate spline taking ``src`` to ``dst`` (kernel |r|, the biharmonic kernel in 3D;
+    ``smoothing`` > 0 adds it to the kernel's diagonal: an approximating spline, Wahba's
+    regularised form), applied to each array of ``points``."""
+    m = src.shape[0]
+    # |r| is conditionally negative definite: the smoothing term enters with the opposite sign
+    K = np.linalg.norm(src[:, None] - src[None], axis=2) - smoothing * np.eye(m)
+    P = np.c_[np.ones(m), src]
+    A = np.zeros((m + 4, m + 4))
+    A[:m, :m], A[:m, m:], A[m:, :m] = K, P, P.T
+    coef = np.linalg.lstsq(A, np.r_[dst, np.zeros((4, 3))], rcond=None)[0]
+    out = []
+    for pts in points:
+        U = np.linalg.norm(pts[:, None] - src[None], axis=2)
+        out.append(U @ coef[:m] + np.c_[np.ones(len(pts)), pts] @ coef[m:])
+    return out
 
 
 def _components(mesh: Mesh) -> int:

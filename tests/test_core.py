@@ -265,6 +265,23 @@ def test_nicp_reuse_matches_direct_factorisation():
     assert a.n_factorizations < b.n_factorizations
 
 
+def test_nicp_solving_for_the_increment_keeps_small_steps_accurate():
+    """A source already within 1e-3 of its target: solved for X itself, the iterative solver's
+    relative tolerance (against the positions) would let CG stop at once; solved for X minus the
+    identity, the result equals the direct factorisation's."""
+    src = grid_mesh(20)
+    tgt = Mesh(src.vertices + [0.0, 0.0, 1e-3] * np.cos(2 * src.vertices[:, :1]), src.faces)
+    stages = [NicpStage(stiffness=s, epsilon=1e-12, max_steps=3) for s in (20.0, 5.0, 1.0)]
+    exact = nicp(src.vertices, src.faces, SurfaceTarget(tgt.vertices, tgt.faces), stages, incremental=False,
+                 reuse_factorization=False)
+    inc = nicp(src.vertices, src.faces, SurfaceTarget(tgt.vertices, tgt.faces), stages, incremental=False,
+               solve_increment=True)
+    assert inc.steps == exact.steps == 9 and inc.n_factorizations < exact.n_factorizations
+    moved = np.abs(exact.vertices - src.vertices).max()
+    assert moved > 1e-4
+    assert np.abs(inc.vertices - exact.vertices).max() < 1e-3 * moved
+
+
 @pytest.mark.parametrize("with_island", [False, True])
 def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
     """The landmarks-and-stiffness step is solved on the landmark vertices alone (Kron reduction);

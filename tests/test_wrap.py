@@ -3,8 +3,8 @@ truth: synthetic subjects (HIFI3D template, shape variation, scans 9x denser tha
 0.05 mm noise, scan landmarks with 0.5 mm noise), then the evaluation on the layout written.
 
 Landmark accuracy matters for the regions: the distance term cannot see sliding along the
-surface, so the landmarks place the template tangentially. With 1 mm landmark noise the mouth's
-IoU falls to about 0.94 (BENCHMARKS.md, "Wrapping")."""
+surface, so the landmarks (through the thin-plate pre-warp) place the template tangentially
+(BENCHMARKS.md, "Wrapping")."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from realy_build.core.errors import InputError
 from realy_build.core.keypoints import read_points
 from realy_build.core.mesh_io import Mesh, read_obj, write_obj
 from realy_build.masks import NOSE_TIP, REGIONS, disk_radius, transfer, write_subject
-from realy_build.wrap import WrapOptions, remove_spikes, wrap
+from realy_build.wrap import WrapOptions, remove_spikes, thin_plate_warp, wrap
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
@@ -111,11 +111,7 @@ def _ious(wrapped) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("region", [
-    "nose", pytest.param("mouth", marks=pytest.mark.xfail(
-        strict=True, reason="mouth IoU 0.93-0.96 over the 5 subjects: S_L slides along the lips by up to ~1 mm "
-                            "(the distance term cannot see it), moving the region's border by a few scan rings")),
-    "forehead", "cheek"])
+@pytest.mark.parametrize("region", REGIONS)
 def test_transferred_regions_match_the_ground_truth(wrapped, region):
     ious = _ious(wrapped)[:, REGIONS.index(region)]
     print(f"\n{region} IoU per subject: {np.round(ious, 4).tolist()}")
@@ -145,9 +141,6 @@ def test_layout_files_are_the_official_layout(wrapped):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="S_L scores 0.05-0.13 mm in mouth, forehead and cheek but 0.10-0.48 mm in the "
-                                       "nose, although the scan regions lie 0.05 mm from S_L: REALY's landmark-guided "
-                                       "bICP measures S_L's sliding along the surface (issue 4 note)")
 def test_evaluation_of_s_l_on_the_written_layout(wrapped, tmp_path):
     """Evaluating S_L itself on the layout written gives < 0.1 mm per region."""
     from eval.cli import main as eval_main
@@ -168,6 +161,22 @@ def test_evaluation_of_s_l_on_the_written_layout(wrapped, tmp_path):
     worst = {r: max(subj["errors_mm"][r] for subj in results["subjects"]) for r in REGIONS}
     print(f"\nevaluation of S_L on the written layout, worst subject per region (mm): {worst}")
     assert max(worst.values()) < 0.1
+
+
+def test_thin_plate_warp_interpolates_and_keeps_affine_maps():
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(20, 3))
+    pts = rng.normal(size=(50, 3))
+    A, t = np.eye(3) + 0.2 * rng.normal(size=(3, 3)), rng.normal(size=3)
+    out, at_src = thin_plate_warp(src, src @ A.T + t, [pts, src])
+    np.testing.assert_allclose(out, pts @ A.T + t, atol=1e-9)  # an affine map is reproduced everywhere
+    bent = src + 0.1 * rng.normal(size=src.shape)
+    np.testing.assert_allclose(thin_plate_warp(src, bent, [src])[0], bent, atol=1e-9)  # interpolates
+    # smoothing approximates: between interpolation and the best affine map (its limit)
+    H = np.c_[np.ones(len(src)), src]
+    affine_residual = np.linalg.norm(H @ np.linalg.lstsq(H, bent, rcond=None)[0] - bent)
+    smooth = thin_plate_warp(src, bent, [src], smoothing=1.0)[0]
+    assert 1e-3 < np.linalg.norm(smooth - bent) < affine_residual
 
 
 def test_spike_removal_restores_displaced_vertices():
@@ -228,16 +237,36 @@ def test_awkward_scans_warn_and_still_wrap(small_bench, case):
         lm = lm.copy()
         lm[[3, 40, 70]] = np.nan
     res, warnings = _wrap(sb, scan, lm)
+    # this subject's outer eye corner (row 36) lies on the eye opening's rim: always left out, and said
+    edge = [w for w in warnings if "edge of a hole or of the scan (rows [36])" in w]
+    others = [w for w in warnings if w not in edge]
+    assert len(edge) == 1 and res.report["landmarks"]["dropped_at_scan_edge"] == [36], warnings
     expect = {"holes": None, "several pieces": "connected pieces", "flipped normals": "flipped normals",
               "NaN landmarks": "missing or NaN (rows [3, 40, 70])"}[case]
     if expect is None:
-        assert warnings == []
+        assert others == []
     else:
-        assert len(warnings) == 1 and expect in warnings[0], warnings
+        assert len(others) == 1 and expect in others[0], warnings
     assert res.report["wrap_error_mm"] < 0.05, res.report["wrap_error_mm"]  # noise-free scan: a close fit
     facial_v = np.unique(sb["inputs"].mesh.faces[sb["facial"]])
     err = np.linalg.norm(res.retopo.vertices - sb["gt"].vertices, axis=1)[facial_v] * sb["scale"]
     assert np.quantile(err, 0.99) < 2.0  # no vertex dragged into a hole or onto the stray patch
+
+
+@pytest.mark.slow
+def test_a_landmark_over_a_hole_is_dropped_with_a_warning(small_bench):
+    """Keypoint 33 (below the nose) with the scan cut away around it: the landmark lands on the
+    hole's rim, so it is left out (and said), and the wrap still fits."""
+    sb = small_bench
+    scan, lm = sb["scan"], sb["lm"]
+    centres = scan.vertices[scan.faces].mean(axis=1)
+    cut = np.linalg.norm(centres - lm[33], axis=1) < 1.5 / sb["scale"]
+    holed = Mesh(scan.vertices, scan.faces[~cut])
+    res, warnings = _wrap(sb, holed, lm)
+    assert any("edge of a hole or of the scan (rows [33, 36])" in w for w in warnings), warnings  # 36: see above
+    assert res.report["landmarks"]["dropped_at_scan_edge"] == [33, 36]
+    assert res.report["landmark_error_mm"]["n"] == 83
+    assert res.report["wrap_error_mm"] < 0.05
 
 
 def test_landmark_problems_are_one_line_errors(small_bench):

@@ -139,7 +139,7 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
          landmark_indices: np.ndarray | None = None, landmark_targets: np.ndarray | None = None,
          reject_factor: float = 2.0, reject_min_distance: float = 1.0, incremental: bool = True,
          correspondence_filter=None, max_steps_cap: int = 200, solver: ReusingSolver | None = None,
-         reuse_factorization: bool = True) -> NicpResult:
+         reuse_factorization: bool = True, solve_increment: bool = False) -> NicpResult:
     """Deform ``source`` onto ``target`` (a :class:`PointTarget`, :class:`SurfaceTarget` or any
     object with ``match(points) -> (matched, distances)``).
 
@@ -147,6 +147,10 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
     dropped (the REALY code's rule); ``correspondence_filter(vertices, matched, distances)`` may
     return a further boolean mask of correspondences to keep. Landmark rows use
     ``landmark_indices`` (source vertex indices) and ``landmark_targets`` (points).
+    ``solve_increment`` solves each step for X minus the identity: the iterative solver's relative
+    tolerance then bounds the error of the deformation rather than of the positions, which matters
+    when the source already lies close to the target (the wrap's pre-warped template: solving for X
+    itself, CG stopped at once and whole stages were skipped).
     """
     V0 = np.asarray(source_vertices, dtype=np.float64)
     n = V0.shape[0]
@@ -205,7 +209,12 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
             if stage.distance_weight == 0 and landmark_indices is not None and reuse_factorization:
                 X = _landmark_only_solve(L, G2, stage.stiffness ** 2, landmark_indices, c, h, rhs_points)
             try:
-                if X is None:
+                if X is None and solve_increment:
+                    # for the change from the identity: the solver's relative tolerance then
+                    # applies to the deformation, not to the (much larger) positions
+                    X = identity + solver.solve(K, rhs - K @ identity,
+                                                X_guess - identity if reuse_factorization else None)
+                elif X is None:
                     X = solver.solve(K, rhs, X_guess if reuse_factorization else None)
             except ValueError:
                 # K is singular when a row of X is unconstrained (a planar region, a piece with no
