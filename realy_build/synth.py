@@ -81,14 +81,18 @@ class Bump:
 
 
 # Region-level shape parameters: nose length/width, lips, brow ridge, cheek fullness, ... Only iBUG-68
-# keypoints are used, so 68-keypoint templates (menpo3d) work too.
+# keypoints are used, so 68-keypoint templates (menpo3d) work too. The mouth's spreads follow adult
+# norms: lip protrusion about 2 mm standard deviation (Ricketts' E-line norms, upper and lower lip
+# each "x +- 2 mm" behind the line) and mouth width ch-ch about 3.4 mm (Farkas' anthropometric
+# norms), i.e. 1.7 mm per corner; they were 1.2 and 1.0 mm, which made the mouth the least varied
+# region (the region-replacement experiment, BENCHMARKS.md).
 DEFAULT_BUMPS: tuple[Bump, ...] = (
     Bump("nose_projection", ((30,),), sigma_mm=10.0, amplitude_sd_mm=2.0),
     Bump("nose_bridge", ((27, 28),), sigma_mm=9.0, amplitude_sd_mm=1.2),
     Bump("nose_width", ((31,), (35,)), sigma_mm=7.0, amplitude_sd_mm=1.0, direction="lateral"),
-    Bump("upper_lip", ((51,),), sigma_mm=8.0, amplitude_sd_mm=1.2),
-    Bump("lower_lip", ((57,),), sigma_mm=8.0, amplitude_sd_mm=1.2),
-    Bump("mouth_width", ((48,), (54,)), sigma_mm=7.0, amplitude_sd_mm=1.0, direction="lateral"),
+    Bump("upper_lip", ((51,),), sigma_mm=8.0, amplitude_sd_mm=2.0),
+    Bump("lower_lip", ((57,),), sigma_mm=8.0, amplitude_sd_mm=2.0),
+    Bump("mouth_width", ((48,), (54,)), sigma_mm=7.0, amplitude_sd_mm=1.7, direction="lateral"),
     Bump("brow_ridge", ((19,), (24,)), sigma_mm=12.0, amplitude_sd_mm=1.2),
     Bump("glabella", ((21, 22),), sigma_mm=10.0, amplitude_sd_mm=1.0),
     Bump("forehead", ((19, 24),), sigma_mm=25.0, amplitude_sd_mm=1.5, offset_mm=(0.0, 30.0, 0.0)),

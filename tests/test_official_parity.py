@@ -36,15 +36,16 @@ pytestmark = [
     pytest.mark.slow,  # ~20 s: synthesis of 2 subjects (~4 s) + their evaluation (~16 s)
 ]
 
-# Official REALY (czh-98/REALY @ 3f13e9a) per-region errors in mm, from compare_official.py on 2026-12-14.
+# Official REALY (czh-98/REALY @ 3f13e9a) per-region errors in mm, from compare_official.py on 2026-12-14
+# (re-measured after the synthetic mouth variation was raised: `compare_official.py -n 2 --topologies HIFI3D`).
 OFFICIAL = {
-    "1": {"nose": 0.4459051, "mouth": 0.9642963, "forehead": 0.2898958, "cheek": 0.4640052},
-    "2": {"nose": 0.4967218, "mouth": 0.4217896, "forehead": 0.1958465, "cheek": 0.3271417},
+    "1": {"nose": 0.459133, "mouth": 0.9492596, "forehead": 0.2834011, "cheek": 0.469683},
+    "2": {"nose": 0.4795338, "mouth": 0.4360978, "forehead": 0.1931008, "cheek": 0.323056},
 }
 # SHA-256 of each subject's inputs (keypoints, 4 regions, metrical scale, prediction), parity_case.subject_fingerprint.
 INPUT_SHA256 = {
-    "1": "b9e34de3cabbd359b7d9c3adad7c6626e4e0d0bfb98e4e0db384e91473f960ff",
-    "2": "e68ffb934099934c9be4942b2385ebea6aeadf0f2be5ff75467b4256574ed98c",
+    "1": "0bf2dc06c1b742752679b41491208a236c3720b617d2f9d021560d1bee5277e2",
+    "2": "74966b5584eaac359b864fa93b43a37c556b91159bb9d42a6e41e69adaf6136b",
 }
 
 

@@ -51,16 +51,11 @@ def test_replaced_region_has_the_largest_error(rows, replaced):
     assert err[replaced] == max(err.values()), err
 
 
-#: Measured 1.75x for the mouth (0.707 mm against 0.224 / 0.441 / 0.548): the cheek's rICP is
-#: weighted by 14 mouth keypoints, so a replaced mouth drags the cheek's alignment (the overlap
-#: the paper's mouth row shows). The other regions reach 2.2x-6.7x.
-MOUTH_SHORTFALL = pytest.mark.xfail(strict=True, reason="mouth replaced: 1.75x the other regions' mean, not 2x")
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("replaced", [pytest.param(r, marks=MOUTH_SHORTFALL) if r == "mouth" else r
-                                      for r in REGIONS])
+@pytest.mark.parametrize("replaced", REGIONS)
 def test_replaced_region_error_is_twice_the_others(rows, replaced):
+    """The mouth is the tight one (2.17x, BENCHMARKS.md): the cheek overlaps it and its rICP is
+    weighted by 14 mouth keypoints, so a replaced mouth also raises the cheek's error."""
     err = {r: _mean(rows, replaced, "errors_mm", "bICP", r) for r in REGIONS}
     others = [err[r] for r in REGIONS if r != replaced]
     assert err[replaced] >= 2.0 * np.mean(others), err
