@@ -33,13 +33,14 @@ from eval.pipeline import BASELINE, FAST, evaluate_subject, load_ground_truth, l
 from eval.protocol import PROTOCOLS, REGIONS  # noqa: E402
 from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
 from realy_build.core.transforms import Similarity, random_rotation  # noqa: E402
+from realy_build.synth import has_default_shape_model  # noqa: E402
 
 TOPOLOGIES = ("HIFI3D", "BFM09", "FLAME")
 
 
 def build_inputs(work: Path, realy_data: Path, n: int, density: int, seed: int) -> Path:
     bench = work / "bench"
-    if not (bench / "synth.json").is_file():
+    if not has_default_shape_model(bench):
         from realy_build.cli import main as build_main
 
         rc = build_main(["synth", "--template", "hifi3d", "--realy-data", str(realy_data), "--out", str(bench),

@@ -56,10 +56,11 @@ def main(argv=None) -> int:
         print(f"region_replacement: no HIFI3D.obj in {args.realy_data}; pass --realy-data", file=sys.stderr)
         return 2
     from realy_build.cli import main as build_main
+    from realy_build.synth import has_default_shape_model
     from realy_build.template_masks import load_template_masks
 
     bench = args.work / f"bench_n{args.subjects}_s{args.seed}_d{args.density}"
-    if not (bench / "synth.json").is_file():
+    if not has_default_shape_model(bench):
         assert build_main(["synth", "--template", "hifi3d", "--realy-data", str(args.realy_data), "--out", str(bench),
                            "-n", str(args.subjects), "--seed", str(args.seed), "--density", str(args.density),
                            "--quiet"]) == 0

@@ -91,6 +91,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import machine_info  # noqa: E402
 
+from realy_build.synth import has_default_shape_model  # noqa: E402
 from realy_build.wrap import WRAP_STAGES, WrapOptions, _landmark_vertices, wrap, wrap_error  # noqa: E402
 
 SUBJECT = "1"
@@ -111,7 +112,7 @@ def _synth_matches(bench: Path, density: int, seed: int, noise_mm: float) -> boo
     except (OSError, ValueError):
         return False
     o = meta.get("options", {})
-    return (meta.get("template") == "hifi3d" and meta.get("seed") == seed and meta.get("n_subjects") == 1
+    return (has_default_shape_model(bench) and meta.get("template") == "hifi3d" and meta.get("seed") == seed and meta.get("n_subjects") == 1
             and o.get("density") == density and o.get("noise_mm") == noise_mm and o.get("holes") == 0)
 
 

@@ -910,6 +910,23 @@ def make_sample_predictions(truths: Sequence[SubjectTruth], template_mesh: Mesh,
     return written
 
 
+#: SynthOptions fields that shape the subjects (rather than how their scans are sampled)
+SHAPE_FIELDS: tuple[str, ...] = ("size_factor_range", "scale_sd", "scale_limit", "global_rbf_count",
+                                 "global_rbf_sigma_mm", "global_rbf_amplitude_sd_mm", "bumps", "amplitude_limit_sd")
+
+
+def has_default_shape_model(out_root: str | Path) -> bool:
+    """Whether the benchmark under ``out_root`` was generated with this code's default shape
+    variation (its ``synth.json`` options); False when it is missing or unreadable. Benchmarks
+    that reuse a generated folder call this so an older generator's subjects are not reused."""
+    try:
+        stored = json.loads((Path(out_root) / SYNTH_JSON).read_text())["options"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    current = json.loads(json.dumps(SynthOptions().to_json()))
+    return all(stored.get(k) == current[k] for k in SHAPE_FIELDS)
+
+
 def read_subject_truth(out_root: str | Path, subject_id: str) -> dict[str, Any]:
     """The ground truth of one subject as written by :func:`generate_benchmark` (for tests and later stages)."""
     from .core.mesh_io import read_obj

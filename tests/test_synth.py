@@ -151,6 +151,19 @@ def test_retopo_is_a_plausible_smooth_deformation(bench, hifi3d):
         assert cos.min() > 0.9  # no flipped or spiky triangles
 
 
+def test_a_benchmark_knows_its_shape_model(bench, tmp_path):
+    from realy_build.synth import has_default_shape_model
+
+    root = bench[0]
+    assert has_default_shape_model(root)
+    meta = json.loads((root / "synth.json").read_text())
+    meta["options"]["bumps"][3]["amplitude_sd_mm"] += 0.5  # as written by a generator with other lip spreads
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "synth.json").write_text(json.dumps(meta))
+    assert not has_default_shape_model(old) and not has_default_shape_model(tmp_path / "missing")
+
+
 def test_same_seed_same_bytes_different_seed_differs(hifi3d, tmp_path):
     from realy_build.synth import SynthOptions, generate_benchmark
 
