@@ -17,8 +17,8 @@ What it measures, in one run:
    ``realy_build.cli._facial_faces`` with the wrap stage's default 12 mm margin, as ``realy-build wrap``.
    The bench folder is reused by later runs with the same options (``--fresh`` rebuilds it).
 2. Ours: ``realy_build.wrap.wrap`` (its thin-plate pre-warp, then the schedule ``WRAP_STAGES``,
-   5 stages x 5 steps), wall clock with the inputs already in memory; it includes the spike removal and its own wrap-error
-   computation. Run ``--repeat`` times (default 2); ``seconds`` is their mean.
+   5 stages x 5 steps), wall clock with the inputs already in memory; it includes the spike
+   removal and its own wrap-error computation. Run ``--repeat`` times (default 2); ``seconds`` is their mean.
 3. Baseline: ``trimesh.registration.nricp_amberg`` (Amberg's optimal-step NICP with a fresh
    ``scipy.sparse.linalg.spsolve`` each iteration), whole template as the source, the scan mesh as
    the target (closest points on faces), in a fresh process (``--baseline-timeout`` can stop it).
@@ -90,7 +90,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import machine_info  # noqa: E402
-
 from realy_build.synth import has_default_shape_model  # noqa: E402
 from realy_build.wrap import WRAP_STAGES, WrapOptions, _landmark_vertices, wrap, wrap_error  # noqa: E402
 
@@ -112,8 +111,8 @@ def _synth_matches(bench: Path, density: int, seed: int, noise_mm: float) -> boo
     except (OSError, ValueError):
         return False
     o = meta.get("options", {})
-    return (has_default_shape_model(bench) and meta.get("template") == "hifi3d" and meta.get("seed") == seed and meta.get("n_subjects") == 1
-            and o.get("density") == density and o.get("noise_mm") == noise_mm and o.get("holes") == 0)
+    return (has_default_shape_model(bench) and meta.get("template") == "hifi3d" and meta.get("seed") == seed
+            and meta.get("n_subjects") == 1 and o.get("density") == density and o.get("noise_mm") == noise_mm and o.get("holes") == 0)
 
 
 def build_bench(work: Path, realy_data: Path, density: int, seed: int, noise_mm: float, min_scan: int,

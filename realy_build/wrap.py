@@ -318,20 +318,21 @@ def _landmarks_on_scan(target: _ScanTarget, lm: np.ndarray, max_distance: float)
 
 def thin_plate_warp(src: np.ndarray, dst: np.ndarray, points: list[np.ndarray], smoothing: float = 0.0
                     ) -> list[np.ndarray]:
-    """The 3D thin-plate spline taking ``src`` to ``dst`` (kernel |r|, the biharmonic kernel in 3D;
-    ``smoothing`` > 0 adds it to the kernel's diagonal: an approximating spline, Wahba's
-    regularised form), applied to each array of ``points``."""
+    """The 3D thin-plate spline taking ``src`` to ``dst`` (kernel |r|, the biharmonic kernel in 3D),
+    applied to each array of ``points``. ``smoothing`` > 0 gives the approximating spline (Wahba's
+    regularised form): |r| is conditionally negative definite, so the smoothing is subtracted from
+    the kernel's diagonal (added to that of the positive kernel -|r|)."""
+    from scipy.spatial.distance import cdist
+
     m = src.shape[0]
-    # |r| is conditionally negative definite: the smoothing term enters with the opposite sign
-    K = np.linalg.norm(src[:, None] - src[None], axis=2) - smoothing * np.eye(m)
+    K = cdist(src, src) - smoothing * np.eye(m)
     P = np.c_[np.ones(m), src]
     A = np.zeros((m + 4, m + 4))
     A[:m, :m], A[:m, m:], A[m:, :m] = K, P, P.T
     coef = np.linalg.lstsq(A, np.r_[dst, np.zeros((4, 3))], rcond=None)[0]
     out = []
     for pts in points:
-        U = np.linalg.norm(pts[:, None] - src[None], axis=2)
-        out.append(U @ coef[:m] + np.c_[np.ones(len(pts)), pts] @ coef[m:])
+        out.append(cdist(pts, src) @ coef[:m] + np.c_[np.ones(len(pts)), pts] @ coef[m:])
     return out
 
 

@@ -109,14 +109,14 @@ def barycentric_weights(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return np.stack([1.0 - v - w, v, w], axis=1)
 
 
-def _sorted_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """Every triangle's three edges, smaller index first, as int64 keys ``a * n + b`` (sorting the
     keys sorts the edges lexicographically, as ``np.unique(axis=0)`` would, several times faster)."""
     faces = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e.sort(axis=1)
     n = int(e.max()) + 1 if e.size else 1
-    return e[:, 0] * n + e[:, 1], e, n
+    return e[:, 0] * n + e[:, 1], n
 
 
 def _decode(keys: np.ndarray, n: int) -> np.ndarray:
@@ -125,13 +125,13 @@ def _decode(keys: np.ndarray, n: int) -> np.ndarray:
 
 def unique_edges(faces: np.ndarray) -> np.ndarray:
     """Undirected edges (e, 2) of a triangle mesh, each once, smaller index first, sorted."""
-    keys, _, n = _sorted_edges(faces)
+    keys, n = _edge_keys(faces)
     return _decode(np.unique(keys), n)
 
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """Edges used by exactly one triangle (sorted, smaller index first)."""
-    keys, _, n = _sorted_edges(faces)
+    keys, n = _edge_keys(faces)
     uniq, counts = np.unique(keys, return_counts=True)
     return _decode(uniq[counts == 1], n)
 
