@@ -12,13 +12,13 @@ Each method runs in its own child process that makes the same data (seeded), res
 kernel's peak-RSS counter (``/proc/self/clear_refs``), runs, and reports wall time and the peak
 resident memory of the run (VmHWM), the data included (983 MB of float64 coordinates):
 
-* ``ours``: eval.basis.build_basis (Procrustes + PCA to 99.9 % variance) and writing the .npz and
+* ``ours``: realy_eval.basis.build_basis (Procrustes + PCA to 99.9 % variance) and writing the .npz and
   .mat (the variation meshes and plots are left out: they do not depend on the mesh count);
 * ``full SVD`` (baseline, same run): numpy.linalg.svd(A, full_matrices=False) of the centred data
   after the same Procrustes step, components kept to the same variance, nothing written.
 
 Reading the meshes from OBJ files is timed separately on 40 files (it scales linearly), in one
-process and with eval.basis.load_stack's worker processes.
+process and with realy_eval.basis.load_stack's worker processes.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def reset_peak() -> bool:
 
 
 def child(method: str, m: int, n: int, seed: int, workdir: str) -> dict:
-    from eval import basis as B
+    from realy_eval import basis as B
 
     X, faces = make_data(m, n, seed)
     data_mb = X.nbytes / 2 ** 20
@@ -148,8 +148,9 @@ def run_child(method: str, args) -> dict:
 
 
 def time_reading(n_files: int, n: int) -> dict:
-    from eval import basis as B
-    from realy_build.core.mesh_io import Mesh, write_obj
+    from realy_build.core.mesh import Mesh
+    from realy_build.core.obj import write_obj
+    from realy_eval import basis as B
 
     X, faces = make_data(n_files, n, 1, modes=20)
     with tempfile.TemporaryDirectory(prefix="realy_basis_read_") as work:
@@ -199,7 +200,8 @@ def main() -> int:
                 f"for {100 * ours['explained']:.2f} %; target <= {TARGET_S:g} s and <= {TARGET_GB:g} GB "
                 f"{'met' if summary['target_met'] else 'NOT met'}")
         if base and not base.get("failed"):
-            line += (f"\nfull SVD: {base['seconds']:.1f} s (SVD {base['svd_s']} s), peak {base['peak_rss_mb'] / 1024:.2f} GB,"
+            line += (f"\nfull SVD: {base['seconds']:.1f} s (SVD {base['svd_s']} s), "
+                     f"peak {base['peak_rss_mb'] / 1024:.2f} GB,"
                      f" {base['components']} components; eigenvalues agree to "
                      f"{max(abs(a / b - 1) for a, b in zip(ours['eigenvalues_head'], base['eigenvalues_head'])):.1e}")
         line += (f"\nreading OBJ: {reading['one_process']['seconds_per_mesh'] * 1000:.0f} ms per mesh in one process, "

@@ -119,7 +119,7 @@ def realy_eval_command() -> list[str]:
     exe = Path(sys.executable).parent / "realy-eval"
     if exe.is_file():
         return [str(exe)]
-    return [sys.executable, "-c", "import sys; from eval.cli import main; sys.exit(main())"]
+    return [sys.executable, "-c", "import sys; from realy_eval.cli import main; sys.exit(main())"]
 
 
 def run_logged(cmd: list[str], cwd: Path | None, log: Path) -> tuple[int, float, float]:
@@ -265,8 +265,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     usable = []
     for topo in topologies:
-        missing = [str(f) for f in (args.official_root / "data" / f"{topo}.obj", args.official_root / "data" / f"{topo}.txt",
-                                    args.realy_data / f"{topo}.obj", args.realy_data / f"{topo}.txt") if not f.is_file()]
+        missing = [str(f) for f in (args.official_root / "data" / f"{topo}.obj",
+                                    args.official_root / "data" / f"{topo}.txt",
+                                    args.realy_data / f"{topo}.obj", args.realy_data / f"{topo}.txt")
+                   if not f.is_file()]
         if missing:
             print(f"compare_official: topology {topo} skipped: missing {', '.join(missing)}", file=sys.stderr)
         else:
@@ -296,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
         pred = pred_dirs[topo]
         fps = {sid: pc.subject_fingerprint(root, pred / f"{sid}.obj", sid) for sid in ids}
         topo_files[topo] = {ext: {"ours": md5(args.realy_data / f"{topo}.{ext}"),
-                                  "official": md5(args.official_root / "data" / f"{topo}.{ext}")} for ext in ("obj", "txt")}
+                                  "official": md5(args.official_root / "data" / f"{topo}.{ext}")}
+                            for ext in ("obj", "txt")}
         if any(v["ours"] != v["official"] for v in topo_files[topo].values()):
             print(f"compare_official: warning: {topo}.obj/.txt differ between {args.realy_data} and the official "
                   "data/ folder", file=sys.stderr)

@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from realy_build.core.geometry import SurfaceQuery, TrimeshSurfaceQuery, incidence_matrix, nearest_vertex  # noqa: E402
-from realy_build.core.mesh_io import read_obj  # noqa: E402
 from realy_build.core.nicp import _data_block, _homogeneous  # noqa: E402
+from realy_build.core.obj import read_obj  # noqa: E402
 from realy_build.core.sparse_solve import _Factor  # noqa: E402
 
 

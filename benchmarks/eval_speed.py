@@ -4,7 +4,7 @@ Builds a synthetic benchmark from the HIFI3D template (scan regions of at least 
 total per subject), makes predictions in HIFI3D (20k vertices), BFM09 (53k) and FLAME (5k)
 topology, and times per subject, in one run:
 
-* ours: ``eval.pipeline.evaluate_subject`` with the default backend (libigl AABB closest points,
+* ours: ``realy_eval.pipeline.evaluate_subject`` with the default backend (libigl AABB closest points,
   one factorisation reused as CG preconditioner across NICP steps), reading the inputs included;
 * the straightforward baseline: the same pipeline with trimesh ``nearest.on_surface`` and a fresh
   ``scipy.sparse.linalg.spsolve`` at every NICP step, as the REALY code works;
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -29,11 +28,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eval.pipeline import BASELINE, FAST, evaluate_subject, load_ground_truth, load_topology  # noqa: E402
-from eval.protocol import PROTOCOLS, REGIONS  # noqa: E402
-from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
+from benchmarks._machine import machine_info  # noqa: E402
+from realy_build.core.obj import read_obj, write_obj  # noqa: E402
 from realy_build.core.transforms import Similarity, random_rotation  # noqa: E402
 from realy_build.synth import has_default_shape_model  # noqa: E402
+from realy_eval.pipeline import BASELINE, FAST, evaluate_subject, load_ground_truth, load_topology  # noqa: E402
+from realy_eval.protocol import PROTOCOLS, REGIONS  # noqa: E402
 
 TOPOLOGIES = ("HIFI3D", "BFM09", "FLAME")
 
@@ -85,8 +85,7 @@ def main(argv=None) -> int:
         print(f"eval_speed: REALY data folder not found at {args.realy_data}; pass --realy-data", file=sys.stderr)
         return 2
     bench = build_inputs(args.work, args.realy_data, args.subjects, args.density, args.seed)
-    results = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
-                           "cpus": __import__("os").cpu_count()},
+    results = {"machine": machine_info(("numpy", "scipy", "libigl", "cholespy")),
                "subjects": args.subjects, "density": args.density, "topologies": {}}
     for name in TOPOLOGIES:
         topo = load_topology(name, args.realy_data)
@@ -94,7 +93,8 @@ def main(argv=None) -> int:
         ours = [time_subject(bench, pred_dir, sid, topo, FAST) for sid in range(1, args.subjects + 1)]
         base = [time_subject(bench, pred_dir, sid, topo, BASELINE) for sid in range(1, args.baseline_subjects + 1)]
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "eval.cli", "--REALY_HIFI3D_keypoints", str(bench / "REALY_HIFI3D_keypoints"),
+        subprocess.run([sys.executable, "-m", "realy_eval.cli",
+                        "--REALY_HIFI3D_keypoints", str(bench / "REALY_HIFI3D_keypoints"),
                         "--REALY_scan_region", str(bench / "REALY_scan_region"), "--prediction", str(pred_dir),
                         "--template_topology", name, "--template_dir", str(args.realy_data),
                         "--scale_path", str(bench / "metrical_scale.txt"), "--save", str(args.work / f"out_{name}"),
@@ -110,10 +110,12 @@ def main(argv=None) -> int:
             "speedup_same_subjects": float(np.sum([b["seconds"] for b in base]) / np.sum(same)),
             "batch_workers2_s_per_subject": batch,
             "max_rel_diff_baseline_vs_ours": float(max(abs(b["errors_mm"][r] - ours[i]["errors_mm"][r])
-                                                       / ours[i]["errors_mm"][r] for i, b in enumerate(base) for r in REGIONS)),
+                                                       / ours[i]["errors_mm"][r]
+                                                       for i, b in enumerate(base) for r in REGIONS)),
         }
         results["topologies"][name] = entry
-        print(f"{name:7s} pred {entry['prediction_vertices']:6d} v, scan regions {entry['scan_region_vertices_per_subject']}"
+        print(f"{name:7s} pred {entry['prediction_vertices']:6d} v, "
+              f"scan regions {entry['scan_region_vertices_per_subject']}"
               f" v: ours {entry['ours_mean_s']:.1f} s/subject (1 process), {batch:.1f} s/subject (--workers 2);"
               f" baseline {entry['baseline_mean_s']:.1f} s/subject; speed-up x{entry['speedup_same_subjects']:.1f};"
               f" max |rel diff| {entry['max_rel_diff_baseline_vs_ours']:.1e}", flush=True)

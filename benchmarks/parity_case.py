@@ -79,7 +79,7 @@ def metrical_scales(root: str | Path) -> np.ndarray:
 def write_hifi3d_predictions(root: str | Path, out_dir: str | Path, ids: list[str], seed: int = SEED,
                              realy_data: str | Path = REALY_DATA) -> list[Path]:
     """Perturbed S_L of each subject in a random frame (``make_sample_predictions``), ``out_dir/<id>.obj``."""
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
     from realy_build.data import load_template
     from realy_build.synth import make_sample_predictions
 
@@ -89,7 +89,7 @@ def write_hifi3d_predictions(root: str | Path, out_dir: str | Path, ids: list[st
     truths = []
     for sid in ids:
         retopo = read_obj(root / "ground_truth" / sid / "retopo.obj", sid)
-        truths.append(SimpleNamespace(subject_id=sid, retopo=retopo, metrical_scale=float(scales[int(sid) - 1]),
+        truths.append(SimpleNamespace(subject_id=sid, retopo=retopo, mm_per_unit=float(scales[int(sid) - 1]),
                                       keypoints=tpl.keypoint_def.evaluate(retopo.vertices, tpl.mesh.faces)))
     preds = make_sample_predictions(truths, tpl.mesh, out_dir, kind="perturbed", seed=seed)
     return [p.path for p in preds]
@@ -102,8 +102,8 @@ def topology_salt(topology: str) -> int:
 def write_mean_shape_predictions(topology: str, out_dir: str | Path, ids: list[str], seed: int = SEED,
                                  realy_data: str | Path = REALY_DATA) -> list[Path]:
     """The topology's mean shape under a seeded random similarity per subject, ``out_dir/<id>.obj``."""
-    from realy_build.core.mesh_io import read_obj, write_obj
-    from realy_build.synth import random_similarity
+    from realy_build.core.obj import read_obj, write_obj
+    from realy_build.core.transforms import random_pose
 
     mesh = read_obj(Path(realy_data) / f"{topology}.obj")
     diag = float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
@@ -112,7 +112,8 @@ def write_mean_shape_predictions(topology: str, out_dir: str | Path, ids: list[s
     paths = []
     for sid in ids:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), topology_salt(topology), int(sid)]))
-        sim = random_similarity(rng, MEAN_SHAPE_SCALE_RANGE, MEAN_SHAPE_TRANSLATION_DIAGONALS * diag)
+        sim = random_pose(rng, MEAN_SHAPE_SCALE_RANGE, MEAN_SHAPE_TRANSLATION_DIAGONALS * diag, scale_law="uniform",
+                          translation_law="radial")
         path = out_dir / f"{sid}.obj"
         write_obj(path, mesh.copy(sim.apply(mesh.vertices)))
         paths.append(path)

@@ -23,9 +23,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eval.pipeline import load_topology  # noqa: E402
-from eval.protocol import PROTOCOLS, REGIONS  # noqa: E402
-from eval.replacement import format_table, run_experiment  # noqa: E402
+from realy_build.replacement import format_table, run_experiment  # noqa: E402
+from realy_eval.pipeline import load_topology  # noqa: E402
+from realy_eval.protocol import PROTOCOLS, REGIONS  # noqa: E402
 
 
 def criteria(rows) -> list[str]:

@@ -71,7 +71,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import machine_info, write_results  # noqa: E402
-from realy_build.core.mesh_io import read_obj, write_obj  # noqa: E402
+from realy_build.core.obj import read_obj, write_obj  # noqa: E402
 from realy_build.render_config import load_config, parse_override  # noqa: E402
 
 PSNR_MIN_DB = 40.0
@@ -164,7 +164,7 @@ def _worker(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
     import bpy
 
-    from realy_build.render import render_subject
+    from realy_build.rendering.views import render_subject
 
     if spec.get("query_defaults"):
         Path(spec["result"]).write_text(json.dumps(_blender_defaults(bpy)))
@@ -358,7 +358,9 @@ def summarise(result: dict) -> dict:
 
 def code_hash() -> str:
     h = hashlib.sha256()
-    for p in ("realy_build/render.py", "realy_build/core/camera.py"):
+    for p in ("realy_build/render.py",
+              *sorted(str(q.relative_to(ROOT)) for q in (ROOT / "realy_build/rendering").glob("*.py")),
+              "realy_build/core/camera.py"):
         h.update((ROOT / p).read_bytes())
     return h.hexdigest()[:16]
 
@@ -386,7 +388,7 @@ def get_reference(runner: Runner, args, preset_cycles: dict, blender: str, mesh:
         info = json.loads(info_path.read_text())
         if info["n_views"] >= n_ref:
             if info.get("code") != code:
-                print(f"{label}: note: realy_build/render.py or core/camera.py changed since the cached reference "
+                print(f"{label}: note: the rendering code or core/camera.py changed since the cached reference "
                       f"was rendered ({info.get('rendered')}); reusing it (cameras and lights are checked per run; "
                       "--fresh-reference if the shading changed)", flush=True)
             print(f"{label}: cached, {info['n_views']} views at {ref_samples} samples ({ref_dir})", flush=True)
@@ -396,7 +398,8 @@ def get_reference(runner: Runner, args, preset_cycles: dict, blender: str, mesh:
     runner_ref = Runner(args, mesh, runner.base, n_ref)
     result = runner_ref.run(cycles_overrides(ref_cycles), ref_dir, label, warmup=False)
     s = summarise(result)
-    info = {"n_views": n_ref, "cycles": result["cycles"], "key": key, "code": code, "seconds_per_view": s["seconds_per_view"],
+    info = {"n_views": n_ref, "cycles": result["cycles"], "key": key, "code": code,
+            "seconds_per_view": s["seconds_per_view"],
             "mean_s_per_view": s["mean_s_per_view"], "blender": blender,
             "rendered": time.strftime("%Y-%m-%d %H:%M:%S")}
     info_path.write_text(json.dumps(info, indent=1))
@@ -427,7 +430,8 @@ class Search:
         runs = []
         for k in range(self.repeat):  # each in a fresh process; the fastest counts (timing noise only slows down)
             o = out if k == 0 else out.with_name(f"{out.name}.r{k}")
-            runs.append(summarise(self.runner.run(cycles_overrides(c), o, f"run{n:02d}-{cid}" + (f".r{k}" if k else ""))))
+            runs.append(summarise(self.runner.run(cycles_overrides(c), o,
+                                                  f"run{n:02d}-{cid}" + (f".r{k}" if k else ""))))
             if k:
                 shutil.rmtree(o, ignore_errors=True)
         best = min(runs, key=lambda r: r["mean_s_per_view"])
@@ -487,12 +491,14 @@ def row(r: dict) -> str:
               + {"RGB_ALBEDO_NORMAL": "N", "RGB_ALBEDO": "A", "RGB": "R"}[c.get("denoise_passes", "RGB_ALBEDO_NORMAL")])
     return (f"{r['n']:>3} {r['stage']:<10} {c['samples']:>5} {adapt:>6} {dn:>4} {lp:>8} "
             f"{'on' if c['persistent_data'] else 'off':>4} {c['tile_size']:>5} {c['threads'] or 'auto':>4} "
-            f"{r['mean_s_per_view']:7.2f} {r['mean_render_cpu_s_per_view'] or 0:6.1f} {r['cpu_utilisation'] or 0:4.2f}  [{per}]  {r['min_psnr_db']:6.2f} {r['min_psnr_fg_db']:6.2f} [{fg}] "
+            f"{r['mean_s_per_view']:7.2f} {r['mean_render_cpu_s_per_view'] or 0:6.1f} "
+            f"{r['cpu_utilisation'] or 0:4.2f}  [{per}]  {r['min_psnr_db']:6.2f} {r['min_psnr_fg_db']:6.2f} [{fg}] "
             f"{'ok' if r['ok'] else '--'}")
 
 
 HEADER = (f"{'#':>3} {'stage':<10} {'spp':>5} {'adapt':>6} {'dn':>4} {'bounces':>8} {'pers':>4} {'tile':>5} "
-          f"{'thr':>4} {'s/view':>7} {'cpu_s':>6} {'util':>4}  [s per view]  {'PSNR':>6} {'fgPSNR':>6} [fg PSNR per view] >=40")
+          f"{'thr':>4} {'s/view':>7} {'cpu_s':>6} {'util':>4}  [s per view]  "
+          f"{'PSNR':>6} {'fgPSNR':>6} [fg PSNR per view] >=40")
 LEGEND = ("s/view: mean wall seconds per view (RGB + depth render + files); cpu_s: CPU seconds per view of the two "
           "Cycles renders, all threads;\nutil: cpu_s / (render wall s x threads), below ~0.9 when other work shares "
           "the cores; PSNR / fgPSNR: minimum over the views, whole image / foreground mask, dB; "
@@ -554,7 +560,7 @@ def find_data(arg: Path | None) -> Path:
     except Exception as exc:  # noqa: BLE001 - any failure: the same message
         print(f"render_speed: error: menpo3d's data (james.obj, james.obj.mtl, james.jpg) is not in {DEFAULT_DATA} "
               f"and could not be fetched ({exc}); pass --data DIR or --mesh SCAN.obj", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,7 +14,8 @@ What it measures, in one run:
    (``REALY_HIFI3D_keypoints/1.obj``) plus seeded Gaussian noise of ``--landmark-noise-mm`` (1 mm)
    per coordinate, converted to scan units with the subject's metrical scale (``metrical_scale.txt``
    line 1, mm per unit). Template masks: ``WORK/bench/template_masks``; the facial region is
-   ``realy_build.cli._facial_faces`` with the wrap stage's default 12 mm margin, as ``realy-build wrap``.
+   ``realy_build.template_masks.face_part_mask`` with the default 12 mm margin (``FACE_MARGIN_MM``),
+   as ``realy-build wrap``.
    The bench folder is reused by later runs with the same options (``--fresh`` rebuilds it).
 2. Ours: ``realy_build.wrap.wrap`` (its thin-plate pre-warp, then the schedule ``WRAP_STAGES``,
    5 stages x 5 steps), wall clock with the inputs already in memory; it includes the spike
@@ -91,10 +92,10 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import machine_info  # noqa: E402
 from realy_build.synth import has_default_shape_model  # noqa: E402
+from realy_build.template_masks import FACE_MARGIN_MM  # noqa: E402
 from realy_build.wrap import WRAP_STAGES, WrapOptions, _landmark_vertices, wrap, wrap_error  # noqa: E402
 
 SUBJECT = "1"
-FACE_MARGIN_MM = 12.0  # realy-build wrap's --face-margin-mm default
 VARIANTS = ("same", "edge-matched")
 
 
@@ -112,14 +113,15 @@ def _synth_matches(bench: Path, density: int, seed: int, noise_mm: float) -> boo
         return False
     o = meta.get("options", {})
     return (has_default_shape_model(bench) and meta.get("template") == "hifi3d" and meta.get("seed") == seed
-            and meta.get("n_subjects") == 1 and o.get("density") == density and o.get("noise_mm") == noise_mm and o.get("holes") == 0)
+            and meta.get("n_subjects") == 1 and o.get("density") == density and o.get("noise_mm") == noise_mm
+            and o.get("holes") == 0)
 
 
 def build_bench(work: Path, realy_data: Path, density: int, seed: int, noise_mm: float, min_scan: int,
                 fresh: bool) -> tuple[Path, int, int]:
     """The synthetic subject; returns (bench folder, density used, scan vertex count)."""
     from realy_build.cli import main as build_main
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
 
     bench = work / "bench"
     while True:
@@ -143,12 +145,12 @@ def build_bench(work: Path, realy_data: Path, density: int, seed: int, noise_mm:
 
 
 def load_inputs(bench: Path, realy_data: Path, noise_mm: float, seed: int) -> dict:
-    from realy_build.cli import _facial_faces
     from realy_build.core.keypoints import read_points
-    from realy_build.data import read_mesh
-    from realy_build.synth import load_synth_inputs
+    from realy_build.core.mesh import read_mesh
+    from realy_build.data import load_template_inputs
+    from realy_build.template_masks import face_part_mask
 
-    inputs = load_synth_inputs("hifi3d", None, realy_data, bench / "template_masks")
+    inputs = load_template_inputs("hifi3d", None, realy_data, bench / "template_masks")
     gt_dir = bench / "ground_truth" / SUBJECT
     scan = read_mesh(gt_dir / "scan.obj", SUBJECT)
     truth = read_mesh(gt_dir / "retopo.obj", SUBJECT)
@@ -156,7 +158,7 @@ def load_inputs(bench: Path, realy_data: Path, noise_mm: float, seed: int) -> di
     mm_per_unit = float(np.loadtxt(bench / "metrical_scale.txt", ndmin=1)[0])
     rng = np.random.default_rng(seed)
     landmarks = keypoints_true + rng.normal(0.0, noise_mm, keypoints_true.shape) / mm_per_unit
-    facial_faces = _facial_faces(inputs, FACE_MARGIN_MM)
+    facial_faces = face_part_mask(inputs.mesh, inputs.masks, inputs.mm_per_unit, FACE_MARGIN_MM)
     if truth.n_vertices != inputs.mesh.n_vertices:
         raise SystemExit("wrap_speed: the ground-truth S_L is not in the template's topology")
     return {"inputs": inputs, "scan": scan, "truth": truth, "keypoints_true": keypoints_true, "landmarks": landmarks,
@@ -359,7 +361,7 @@ def code_state() -> dict:
 
 def save_mesh(d: dict, args, name: str, vertices: np.ndarray) -> None:
     if args.save_meshes:
-        from realy_build.core.mesh_io import write_obj
+        from realy_build.core.obj import write_obj
 
         path = args.work / "results" / f"{name}.obj"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -393,11 +395,8 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
-    ap.add_argument("--work", type=Path, default=Path("/tmp/realy_wrap_speed"),
-                    help="work folder for the synthetic input (default: %(default)s)")
+def add_input_arguments(ap: argparse.ArgumentParser) -> None:
+    """The synthetic subject's options (also used by benchmarks/wrap_rbf_check.py)."""
     ap.add_argument("--realy-data", type=Path, default=ROOT.parent / "shared" / "anchors" / "realy_data",
                     help="REALY's public data folder with HIFI3D.obj/.txt (default: ../shared/anchors/realy_data)")
     ap.add_argument("--density", type=int, default=4, help="synth scan density (default: %(default)s)")
@@ -408,6 +407,14 @@ def main(argv=None) -> int:
                     help="Gaussian noise per landmark coordinate, mm (default: %(default)s)")
     ap.add_argument("--min-scan-vertices", type=int, default=150_000,
                     help="raise the density until the scan has this many vertices (default: %(default)s)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/realy_wrap_speed"),
+                    help="work folder for the synthetic input (default: %(default)s)")
+    add_input_arguments(ap)
     ap.add_argument("--fresh", action="store_true", help="rebuild the synthetic input even if it exists")
     ap.add_argument("--repeat", type=int, default=2, help="runs of ours (default: %(default)s)")
     ap.add_argument("--no-baseline", action="store_true", help="time ours only")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from realy_build.core.console import logging_as
 from realy_build.core.errors import InputError
 
 DESCRIPTION = """\
@@ -60,14 +61,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", choices=("auto", "render", "projection"), default="auto",
                    help="the variations PNG: Cycles renders (auto: when bpy is importable) or a shaded projection")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (warnings and errors only)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more detail (debug messages)")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, renderer=None) -> int:
+    """``realy-eval basis``; ``renderer(mesh, camera) -> image`` draws the variations figure (the CLI
+    layer passes the render stage's; without one the figure is a shaded projection)."""
+    args = build_parser().parse_args(argv)
+    with logging_as("realy-eval basis", quiet=args.quiet, verbose=args.verbose):
+        return _run(args, renderer)
+
+
+def _run(args, renderer) -> int:
     from . import basis as B
 
-    args = build_parser().parse_args(argv)
     if not 0 < args.variance <= 1:
         print("realy-eval basis: error: --variance must be in (0, 1]", file=sys.stderr)
         return 2
@@ -82,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         X, first, names = B.load_stack(files, progress=not args.quiet)
         uv = face_uv = kp = kp_tri = kp_bary = kp_pos = None
         if args.template is not None:
-            from realy_build.core.mesh_io import read_mesh
+            from realy_build.core.mesh import read_mesh
 
             tpl = read_mesh(args.template)
             if tpl.n_vertices != first.n_vertices or not np.array_equal(tpl.faces, first.faces):
@@ -107,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             t1 = time.perf_counter()
             meas = B.measures(basis, X, coeffs, args.mm_per_unit, args.folds, args.samples, args.seed)
             basis.info["measures_s"] = round(time.perf_counter() - t1, 2)
-        report = B.write_all(basis, args.out, meas, args.show, kp_pos, args.plot)
+        report = B.write_all(basis, args.out, meas, args.show, kp_pos, args.plot, renderer)
     except InputError as exc:
         print(f"realy-eval basis: error: {exc.line()}", file=sys.stderr)
         return 2

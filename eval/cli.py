@@ -14,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from realy_build.core.console import logging_as
 from realy_build.core.errors import InputError
 from realy_build.core.keypoints import read_points
-from realy_build.core.mesh_io import Mesh, read_obj, write_obj
+from realy_build.core.mesh import Mesh
+from realy_build.core.obj import read_obj, write_obj
 
 from .pipeline import Topology, evaluate_subject, load_ground_truth, load_topology
 from .protocol import PROTOCOLS, REGIONS
@@ -80,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the aligned predictions and deformed scan regions (region_align_save/)")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no_error_maps", action="store_true", help="skip the per-region PLY error maps")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (warnings and errors only)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more detail (debug messages)")
     return p
 
 
@@ -206,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
             records.append(rec)
             _progress(bar, rec)
     else:
-        with ProcessPoolExecutor(max_workers=args.workers, initializer=_init_worker, initargs=(args_dict, True)) as pool:
+        with ProcessPoolExecutor(max_workers=args.workers, initializer=_init_worker,
+                                 initargs=(args_dict, True)) as pool:
             futures = [pool.submit(evaluate_one, stem, str(path)) for stem, path in preds]
             for fut in futures:
                 rec = fut.result()
@@ -231,16 +235,19 @@ def _progress(bar, rec: SubjectRecord) -> None:
         bar.write(f"failed: {rec.message}", file=sys.stderr)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, renderer=None) -> int:
+    """``realy-eval``. ``renderer``: how ``realy-eval basis`` renders its figure (see
+    :func:`realy_eval.basis.plot_variations`); the ``realy-eval`` command passes the render stage's."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "basis":  # realy-eval basis ...: the PCA basis export
         from .basis_cli import main as basis_main
 
-        return basis_main(argv[1:])
+        return basis_main(argv[1:], renderer)
     args = build_parser().parse_args(argv)
     if args.workers < 1:
         build_parser().error("--workers must be at least 1")
-    return run(args)
+    with logging_as("realy-eval", quiet=args.quiet, verbose=args.verbose):
+        return run(args)
 
 
 if __name__ == "__main__":  # pragma: no cover

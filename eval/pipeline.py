@@ -18,16 +18,21 @@ from pathlib import Path
 import numpy as np
 
 from realy_build.core.errors import InputError
-from realy_build.core.geometry import (SurfaceQuery, TrimeshSurfaceQuery, barycentric_weights, boundary_vertices,
-                                      nearest_vertex)
+from realy_build.core.geometry import (
+    SurfaceQuery,
+    TrimeshSurfaceQuery,
+    barycentric_weights,
+    boundary_vertices,
+    nearest_vertex,
+)
 from realy_build.core.keypoints import N_IBUG, N_REALY, BarycentricKeypoints, read_keypoint_definition
-from realy_build.core.mesh_io import Mesh, read_obj
+from realy_build.core.mesh import Mesh
 from realy_build.core.nicp import PointTarget, SurfaceTarget, nicp
+from realy_build.core.obj import read_obj, read_vertex_rows
 from realy_build.core.sparse_solve import ReusingSolver, SpsolveSolver
 from realy_build.core.transforms import Similarity, realy_similarity, umeyama
 
 from .protocol import REGIONS, RICP_KEYPOINT_DIVISOR, RICP_KEYPOINTS, SEVEN_KEYPOINTS, Protocol, available_keypoints
-
 
 # ------------------------------------------------------------------------------------- inputs
 
@@ -62,7 +67,8 @@ def resolve_topology_paths(name_or_path: str, template_dir: str | Path = "./data
     return obj, txt
 
 
-def load_topology(name_or_path: str, template_dir: str | Path = "./data", template_mask: str | Path | None = None) -> Topology:
+def load_topology(name_or_path: str, template_dir: str | Path = "./data",
+                  template_mask: str | Path | None = None) -> Topology:
     obj, txt = resolve_topology_paths(name_or_path, template_dir)
     mesh = read_obj(obj)
     kp = read_keypoint_definition(txt, mesh.faces)
@@ -91,7 +97,7 @@ class GroundTruth:
     subject_id: int
     keypoints: np.ndarray  # (85, 3) scan units; (68, 3) for a benchmark built on a 68-keypoint template
     regions: dict[str, Mesh]
-    scale_mm: float  # mm per scan unit
+    mm_per_unit: float  # mm per scan unit
 
 
 def _as_float32(v: np.ndarray) -> np.ndarray:
@@ -117,13 +123,13 @@ def _prepare_region(mesh: Mesh, protocol: Protocol, path, subject) -> Mesh:
 
 
 def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: str | Path,
-                      metrical_scale: np.ndarray, protocol: Protocol, subject: str | None = None,
+                      mm_per_unit: np.ndarray, protocol: Protocol, subject: str | None = None,
                       scale_path: str | Path | None = None) -> GroundTruth:
     subject = subject or str(subject_id)
-    if not 1 <= subject_id <= len(metrical_scale):
-        raise InputError(f"no metrical scale for subject {subject_id} (the file has {len(metrical_scale)} values)",
+    if not 1 <= subject_id <= len(mm_per_unit):
+        raise InputError(f"no metrical scale for subject {subject_id} (the file has {len(mm_per_unit)} values)",
                          scale_path, subject)
-    scale = float(metrical_scale[subject_id - 1])
+    scale = float(mm_per_unit[subject_id - 1])
     if not np.isfinite(scale) or scale <= 0:
         raise InputError(f"metrical scale of subject {subject_id} is {scale} (must be a positive number of mm "
                          "per scan unit)", scale_path, subject)
@@ -145,17 +151,8 @@ def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: 
 
 
 def read_obj_points(path: Path, subject: str | None) -> np.ndarray:
-    rows = []
-    for lineno, line in enumerate(Path(path).read_text(errors="replace").splitlines(), 1):
-        if line.startswith("v "):
-            toks = line.split()[1:4]
-            if len(toks) != 3:
-                raise InputError(f"line {lineno}: vertex needs 3 coordinates", path, subject)
-            rows.append(toks)
-    try:
-        pts = np.array(rows, dtype=np.float64).reshape(-1, 3)
-    except ValueError as exc:
-        raise InputError(f"unparsable coordinate ({exc})", path, subject) from None
+    """A REALY keypoint file's points (``v`` rows), all finite."""
+    pts = read_vertex_rows(path, subject)
     if not np.isfinite(pts).all():
         raise InputError("keypoints contain NaN or infinite values", path, subject)
     return pts
@@ -320,7 +317,7 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
         region = gt.regions[name]
         rq = SurfaceQuery(region.vertices, region.faces)  # our addition (p2h errors): always libigl
         rb = boundary_vertices(region.faces, region.vertices.shape[0])
-        margin = P2H_MARGIN_MM / gt.scale_mm
+        margin = P2H_MARGIN_MM / gt.mm_per_unit
         g_p2h = _p2h(Vg, region, rq, rb, margin)
 
         # 2. rICP (its first query is the gICP scan -> prediction distance)
@@ -343,10 +340,11 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
         lmk_idx = lmk_tgt = None
         if with_landmarks:
             bidx = available_keypoints(protocol.bicp_keypoints[name], n_kp)
-            lmk_idx, lmk_dist = nearest_vertex(region.vertices, kp_gt[bidx]) if bidx else (np.zeros(0, int), np.zeros(0))
+            lmk_idx, lmk_dist = (nearest_vertex(region.vertices, kp_gt[bidx]) if bidx
+                                 else (np.zeros(0, int), np.zeros(0)))
             lmk_tgt = kp_r[bidx]
             if protocol.bicp_landmark_max_mm is not None:  # a keypoint off the region would drag its border
-                near = lmk_dist * gt.scale_mm <= protocol.bicp_landmark_max_mm
+                near = lmk_dist * gt.mm_per_unit <= protocol.bicp_landmark_max_mm
                 lmk_idx, lmk_tgt = lmk_idx[near], lmk_tgt[near]
             if lmk_idx.size == 0:  # no usable landmark: the schedule without landmarks
                 stages, with_landmarks, lmk_idx, lmk_tgt = list(protocol.stages_without_landmarks), False, None, None
@@ -354,11 +352,11 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
                         landmark_targets=lmk_tgt, reject_factor=protocol.reject_factor,
                         reject_min_distance=protocol.reject_min_distance, solver=backend.solver())
         corr = pred_query.closest(deformed.vertices)
-        vertex_err = np.linalg.norm(corr.points - region.vertices, axis=1) * gt.scale_mm
+        vertex_err = np.linalg.norm(corr.points - region.vertices, axis=1) * gt.mm_per_unit
         result.regions[name] = RegionResult(
             error_mm=float(vertex_err.mean()), vertex_error_mm=vertex_err, ricp_iterations=fit.iterations,
-            nicp_steps=deformed.steps, gicp_h2p_mm=g_h2p * gt.scale_mm, gicp_p2h_mm=g_p2h * gt.scale_mm,
-            ricp_h2p_mm=r_h2p * gt.scale_mm, ricp_p2h_mm=r_p2h * gt.scale_mm, ricp_transform=fit.transform,
+            nicp_steps=deformed.steps, gicp_h2p_mm=g_h2p * gt.mm_per_unit, gicp_p2h_mm=g_p2h * gt.mm_per_unit,
+            ricp_h2p_mm=r_h2p * gt.mm_per_unit, ricp_p2h_mm=r_p2h * gt.mm_per_unit, ricp_transform=fit.transform,
             deformed_region=deformed.vertices, correspondences=corr.points)
     result.seconds = time.perf_counter() - t0
     return result

@@ -14,7 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from realy_build.core.mesh_io import Mesh, atomic_path, write_ply, write_text_atomic
+from realy_build import provenance
+from realy_build.core.fileio import atomic_path, write_text_atomic
+from realy_build.core.mesh import Mesh
+from realy_build.core.ply import write_ply
 
 from .protocol import REGIONS
 
@@ -193,7 +196,8 @@ def write_reports(save: Path, records: list[SubjectRecord], protocol: str, meta:
     write_text_atomic(save / "REALY_error.txt", realy_error_txt(records))
     write_text_atomic(save / "results.csv", results_csv(records))
     write_text_atomic(save / "results.json", json.dumps(
-        {**meta, "protocol": protocol, "summary": summary, "subjects": [r.to_json() for r in records]},
+        {**meta, "protocol": protocol, "summary": summary, "subjects": [r.to_json() for r in records],
+         "made_by": provenance()},
         indent=1, allow_nan=True) + "\n")
     text = format_summary(summary, protocol)
     failed = [r for r in records if r.status != "ok"]

@@ -26,8 +26,8 @@ axes, each with four image-up directions (24 views: any orientation, upside down
 included, is within ~55 degrees of one of them); the view with the highest detection score gives
 the first solve. If none finds a face, 48 more views along the diagonals between the axes.
 
-Units: ``metrical_scale`` is millimetres per unit of the aligned space, ``scan_unit_mm / s``
-(``scan_unit_mm``, default 1: the raw scan in millimetres). The convergence tolerances and the
+Units: ``mm_per_unit`` is millimetres per unit of the aligned space, ``scan_mm_per_unit / s``
+(``scan_mm_per_unit``, default 1: the raw scan in millimetres). The convergence tolerances and the
 residuals are in the scan's millimetres.
 """
 
@@ -35,23 +35,29 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
+import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .core.camera import Camera, intrinsics, look_at
+from . import provenance
+from .core.camera import Camera, centred_intrinsics, distance_to_fit, look_at, pixel_rays
 from .core.errors import InputError, SubjectError
+from .core.face import face_frame
+from .core.fileio import staged_outputs, write_text_atomic
 from .core.geometry import SurfaceQuery, barycentric_weights
 from .core.keypoints import BarycentricKeypoints
-from .core.mesh_io import Mesh, copy_material, read_mesh, staged_outputs, write_obj, write_text_atomic
+from .core.mesh import Mesh, read_mesh
+from .core.obj import copy_material, write_obj
 from .core.transforms import Similarity, rotation_angle_deg, umeyama
 from .landmarks import Detection, Detector, DetectorUnavailable, draw, get_detector
-from .template_masks import face_frame
+
+logger = logging.getLogger(__name__)
 
 CALIBRATION_VERSION = 2
+CANDIDATE_FILL = 0.46  # the whole scan (its bounding sphere) spans this much of a candidate view
 
 
 class AlignmentError(SubjectError, RuntimeError):
@@ -78,19 +84,17 @@ class AlignSettings:
     max_median_residual_mm: float = 10.0  # a converged fit above this is reported as a failure
     min_inlier_fraction: float = 0.5
     shaded: bool = False  # render without the texture
-    scan_unit_mm: float = 1.0
-    render_config: str = "preview"
-    samples: int = 4
-    render_overrides: tuple[str, ...] = ("cycles.denoise_quality=FAST",)
+    scan_mm_per_unit: float = 1.0
+    render_config: str = "preview"  # its sampler settings are the frontal renders' (4 samples, OIDN FAST)
+    samples: int | None = None  # None: the render config's
+    render_overrides: tuple[str, ...] = ()
     calibration_resolution: int = 768
 
 
 # ------------------------------------------------------------------------------- cameras (numpy)
 
 def _K(settings: AlignSettings, size: int) -> np.ndarray:
-    f = settings.focal * size
-    c = (size - 1) / 2.0  # the optical axis through the image centre (OpenCV pixel-centre convention)
-    return intrinsics(f, f, c, c)
+    return centred_intrinsics(settings.focal * size, size)
 
 
 @dataclass
@@ -110,7 +114,7 @@ def template_camera(keypoints: np.ndarray, settings: AlignSettings, size: int | 
     centre = fr.origin + fr.axes.T @ ((local.min(0) + local.max(0)) / 2 * np.array([1, 1, 0]))
     span = float(max(np.ptp(local[:, 0]), np.ptp(local[:, 1])))
     K = _K(settings, size)
-    dist = span * K[0, 0] / (settings.fill * size) + float(np.ptp(local[:, 2]))
+    dist = distance_to_fit(span, K, size, settings.fill, depth=float(np.ptp(local[:, 2])))
     cam = look_at(K, size, size, centre + fr.axes[2] * dist, centre, fr.axes[1])
     return TemplateCamera(cam, centre, fr.axes)
 
@@ -120,15 +124,6 @@ def camera_in_scan(tc: Camera, T: Similarity) -> Camera:
     R = tc.R @ T.R
     t = (tc.R @ T.t + tc.t) / T.scale
     return Camera(tc.K, R, t, tc.width, tc.height)
-
-
-def pixel_rays(cam: Camera, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Origins and unit directions (world frame) of the rays through pixels ``uv`` (n, 2)."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    d_cam = np.linalg.solve(cam.K, np.vstack([uv.T, np.ones(len(uv))])).T
-    d = d_cam @ cam.R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return np.repeat(cam.centre[None], len(uv), axis=0), d
 
 
 @dataclass
@@ -220,7 +215,7 @@ class Targets:
 
 
 def template_targets(template, detector: Detector, settings: AlignSettings, calibration: str | Path | None = None,
-                     cache_dir: str | Path | None = None, log=print) -> Targets:
+                     cache_dir: str | Path | None = None, log=logger.info) -> Targets:
     contour = np.zeros(detector.n_points, dtype=bool)
     contour[list(detector.contour)] = True
     if detector.name == "dlib":
@@ -262,15 +257,15 @@ def read_calibration(path: str | Path, mesh: Mesh, n_points: int) -> Barycentric
     return kdef
 
 
-def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=None, log=print
+def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=None, log=logger.info
               ) -> tuple[BarycentricKeypoints, str]:
     """The detector's points on the template: render the template (shaded) with the template
     camera and four views 8 degrees around it, detect, lift onto the template, average the five
     liftings and put the mean back on the surface. Cached per template and detector version."""
-    from .data import _cache_dir, keypoints_on_surface
+    from .data import cache_root, keypoints_on_surface
 
     key = _template_hash(template.mesh, template.keypoints)
-    cache = _cache_dir(cache_dir) / "calibration" / f"{detector.name}-{key}-v{CALIBRATION_VERSION}.json"
+    cache = cache_root(cache_dir) / "calibration" / f"{detector.name}-{key}-v{CALIBRATION_VERSION}.json"
     if cache.is_file():
         try:
             d = json.loads(cache.read_text())
@@ -279,7 +274,7 @@ def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=N
                         f"calibration {cache}")
         except (ValueError, KeyError):
             pass
-    from .render import PreviewScene
+    from .rendering.scene import PreviewScene
 
     log(f"calibrating {detector.name} on template {template.name} (once; cached in {cache.parent})")
     size = settings.calibration_resolution
@@ -315,8 +310,9 @@ def _orbit(tc: TemplateCamera, yaw_deg: float, pitch_deg: float) -> Camera:
 def _render_cfg(settings: AlignSettings, size: int) -> dict:
     from .render_config import load_config
 
-    return load_config(settings.render_config, [f"image.width={size}", f"image.height={size}",
-                                                f"cycles.samples={settings.samples}", *settings.render_overrides])
+    samples = [] if settings.samples is None else [f"cycles.samples={settings.samples}"]
+    return load_config(settings.render_config, [f"image.width={size}", f"image.height={size}", *samples,
+                                                *settings.render_overrides])
 
 
 # ------------------------------------------------------------------------------ automatic start
@@ -332,7 +328,7 @@ def candidate_cameras(vertices: np.ndarray, settings: AlignSettings, diagonal: b
     radius = float(np.linalg.norm(sub - centre, axis=1).max())
     size = settings.candidate_resolution
     K = _K(settings, size)
-    dist = radius * K[0, 0] / (0.46 * size) + radius
+    dist = distance_to_fit(radius, K, size, CANDIDATE_FILL, depth=radius)
     dirs = []
     if not diagonal:
         for i in range(3):
@@ -375,7 +371,7 @@ class Iteration:
 @dataclass
 class AlignResult:
     transform: Similarity  # scan -> aligned (template frame)
-    metrical_scale: float
+    mm_per_unit: float
     converged: bool
     iterations: list[Iteration]
     start: dict
@@ -391,9 +387,9 @@ class AlignResult:
 
 
 def _template_mm_per_unit(template) -> tuple[float, str]:
-    if template.units_mm:
-        return float(template.units_mm), "template"
-    from .synth import OUTER_EYE_DISTANCE_MM, mm_per_unit_from_keypoints
+    if template.mm_per_unit:
+        return float(template.mm_per_unit), "template"
+    from .core.face import OUTER_EYE_DISTANCE_MM, mm_per_unit_from_keypoints
 
     return (mm_per_unit_from_keypoints(template.keypoints),
             f"estimated: outer eye corners (iBUG 36-45) taken as {OUTER_EYE_DISTANCE_MM:g} mm apart")
@@ -402,31 +398,108 @@ def _template_mm_per_unit(template) -> tuple[float, str]:
 def align_scan(scan: Mesh, scan_path: str | Path | None, template, settings: AlignSettings | None = None,
                init_landmarks: np.ndarray | None = None, calibration: str | Path | None = None,
                detector: Detector | None = None, subject: str | None = None, log=None,
-               cache_dir: str | Path | None = None) -> AlignResult:
-    """Align ``scan`` to ``template``; raises :class:`AlignmentError` when it cannot."""
-    from .render import PreviewScene
+               cache_dir: str | Path | None = None, session: AlignSession | None = None) -> AlignResult:
+    """Align ``scan`` to ``template``; raises :class:`AlignmentError` when it cannot.
+
+    ``session``: an :class:`AlignSession` whose detector and Blender scene are used (and kept)
+    instead of new ones; same results."""
+    from .rendering.scene import PreviewScene
 
     settings = settings or AlignSettings()
     subject = subject or (Path(scan_path).stem if scan_path else "scan")
     log = log or (lambda msg: None)
     t_start = time.perf_counter()
     _check_scan(scan, scan_path, subject, settings)
+    if session is not None:
+        detector = detector or session.detector
+        if detector.name != settings.detector:
+            raise ValueError(f"the session's detector is {detector.name}, the settings ask for {settings.detector}")
     own = detector is None
     detector = detector or get_detector(settings.detector)
     try:
         targets = template_targets(template, detector, settings, calibration, cache_dir, log)
         tcam = template_camera(template.keypoints, settings)
         query = SurfaceQuery(scan.vertices, scan.faces)
-        scene = PreviewScene(scan, scan_path, _render_cfg(settings, settings.resolution), shaded=settings.shaded,
-                             subject=subject)
+        if session is not None:  # (after the calibration, which resets Blender when it renders)
+            scene = session.scene_for(scan, scan_path, settings, subject)
+        else:
+            scene = PreviewScene(scan, scan_path, _render_cfg(settings, settings.resolution), shaded=settings.shaded,
+                                 subject=subject)
         try:
             return _loop(scan, scan_path, template, settings, init_landmarks, detector, targets, tcam, query, scene,
                          subject, log, t_start)
         finally:
-            scene.close()
+            if session is None:
+                scene.close()
     finally:
         if own:
             detector.close()
+
+
+class AlignSession:
+    """One detector and one Blender preview scene shared by a batch of alignments.
+
+    ``align_scan(..., session=s)`` / ``run(..., session=s)`` (or :meth:`align`, :meth:`run`) swap
+    each scan into the same scene (:meth:`PreviewScene.replace_mesh`) instead of resetting Blender
+    and building a new one, and use the detector made once (MediaPipe's graphs are built per
+    detector). The transforms are the same as with a fresh scene and detector per scan
+    (tests/test_align.py). A new scene is built when there is none yet, when the render config
+    differs (another resolution, sampler), or when something else reset Blender in between (a
+    calibration, another PreviewScene). Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, settings: AlignSettings | None = None, detector: Detector | None = None):
+        self.settings = settings or AlignSettings()
+        self._own_detector = detector is None
+        self.detector = detector or get_detector(self.settings.detector)
+        self._scene = None
+        self._cfg: dict | None = None
+        self.scenes_built = 0  # Blender scenes set up so far
+        self.meshes_swapped = 0  # alignments that reused the scene
+
+    def scene_for(self, scan: Mesh, scan_path, settings: AlignSettings, subject: str):
+        """The shared preview scene holding ``scan``, rendered with ``settings``' config."""
+        from .rendering.scene import PreviewScene
+
+        cfg = _render_cfg(settings, settings.resolution)
+        if self._scene is not None and cfg == self._cfg and self._scene.is_current():
+            self._scene.replace_mesh(scan, scan_path, shaded=settings.shaded, subject=subject)
+            self.meshes_swapped += 1
+        else:
+            if self._scene is not None:
+                self._scene.close()
+                self._scene = None
+            self._scene = PreviewScene(scan, scan_path, cfg, shaded=settings.shaded, subject=subject)
+            self._cfg = cfg
+            self.scenes_built += 1
+        return self._scene
+
+    def align(self, scan: Mesh, scan_path: str | Path | None, template, init_landmarks: np.ndarray | None = None,
+              calibration: str | Path | None = None, subject: str | None = None, log=None,
+              cache_dir: str | Path | None = None, settings: AlignSettings | None = None) -> AlignResult:
+        """:func:`align_scan` in this session (``settings`` default: the session's)."""
+        return align_scan(scan, scan_path, template, settings or self.settings, init_landmarks, calibration,
+                          subject=subject, log=log, cache_dir=cache_dir, session=self)
+
+    def run(self, scan_path: str | Path, template, out_dir: str | Path, init_landmarks_path=None, calibration=None,
+            subject: str | None = None, log=None, settings: AlignSettings | None = None) -> dict:
+        """:func:`run` in this session."""
+        return run(scan_path, template, out_dir, settings or self.settings, init_landmarks_path, calibration,
+                   subject, log, session=self)
+
+    def close(self) -> None:
+        if self._scene is not None:
+            self._scene.close()
+            self._scene = None
+        if self._own_detector:
+            self.detector.close()
+            self._own_detector = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def _check_scan(scan: Mesh, path, subject: str, settings: AlignSettings) -> None:
@@ -469,7 +542,8 @@ def _start(scan, scan_path, template, settings, init_landmarks, detector, target
     for diagonal in (False, True):
         for cam in candidate_cameras(scan.vertices, settings, diagonal):
             tried += 1
-            det = detector.detect(scene.render(cam, samples=settings.candidate_samples, denoise=settings.candidate_denoise))
+            det = detector.detect(scene.render(cam, samples=settings.candidate_samples,
+                                               denoise=settings.candidate_denoise))
             if det is None or det.n != detector.n_points or det.score < detector.candidate_min_score:
                 continue
             if best is None or det.score > best[0].score:
@@ -508,12 +582,12 @@ def _loop(scan, scan_path, template, settings, init_landmarks, detector, targets
         # view, are averaged, which takes the detector's image-to-image jitter out of the fixed point
         history.append(lifted.points)
         src = np.mean(history[-max(1, settings.average):], axis=0)
-        mm = settings.scan_unit_mm / T.scale  # mm per template unit under the current transform
+        mm = settings.scan_mm_per_unit / T.scale  # mm per template unit under the current transform
         fit = robust_similarity(src, targets.points, targets.use, settings.outlier_k,
                                 settings.outlier_floor_mm / mm)
         Tn = fit.transform
         rot, disp, dscale = transform_change(T, Tn, centre)
-        mm_n = settings.scan_unit_mm / Tn.scale
+        mm_n = settings.scan_mm_per_unit / Tn.scale
         res = fit.residuals[fit.inliers] * mm_n
         iters.append(Iteration(it, round(det.score, 4), det.n, int(lifted.hit.sum()), int(fit.inliers.sum()),
                                round(float(np.median(res)), 4), round(float(np.sqrt(np.mean(res ** 2))), 4),
@@ -528,8 +602,9 @@ def _loop(scan, scan_path, template, settings, init_landmarks, detector, targets
             converged = True
             break
     det, lifted, fit, image, cam = last
-    result = AlignResult(T, settings.scan_unit_mm / T.scale, converged, iters, start, det, lifted, fit.inliers, image,
-                         cam, targets, scene.renders, round(time.perf_counter() - t_start, 2), detector.version())
+    result = AlignResult(T, settings.scan_mm_per_unit / T.scale, converged, iters, start, det, lifted, fit.inliers,
+                         image, cam, targets, scene.renders, round(time.perf_counter() - t_start, 2),
+                         detector.version())
     if not converged:
         raise AlignmentError(f"did not converge in {settings.max_iterations} iterations (last change "
                              f"{iters[-1].rotation_change_deg:.3f} deg, {iters[-1].translation_change_mm:.3f} mm, "
@@ -576,9 +651,9 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
             "subject": subject, "scan": str(scan_path.resolve()), "template": template.name,
             "convention": "aligned = scale * R @ x + t for every scan vertex x (column vectors)",
             "scale": T.scale, "R": T.R.tolist(), "t": T.t.tolist(),
-            "metrical_scale": result.metrical_scale,
-            "metrical_scale_note": "millimetres per unit of the aligned space = scan_unit_mm / scale",
-            "scan_unit_mm": settings.scan_unit_mm,
+            "mm_per_unit": result.mm_per_unit,
+            "metrical_scale_note": "millimetres per unit of the aligned space = scan_mm_per_unit / scale",
+            "scan_mm_per_unit": settings.scan_mm_per_unit,
             "template_mm_per_unit": t_mm, "template_mm_per_unit_source": t_mm_src,
             "converged": result.converged, "start": result.start,
             "detector": settings.detector, "detector_version": result.detector_version,
@@ -594,14 +669,16 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
             "landmark_used": used.astype(int).tolist(),
             "landmark_faces": result.lifted.faces.tolist(),
             "landmark_bary": np.round(result.lifted.bary, 6).tolist(),
+            "made_by": provenance(),
         }
         (stage / "alignment.json").write_text(json.dumps(doc, indent=1))
     return doc
 
 
 def run(scan_path: str | Path, template, out_dir: str | Path, settings: AlignSettings, init_landmarks_path=None,
-        calibration=None, subject: str | None = None, log=None, detector: Detector | None = None) -> dict:
-    """Read, align and write one subject (the CLI's unit of work)."""
+        calibration=None, subject: str | None = None, log=None, detector: Detector | None = None,
+        session: AlignSession | None = None) -> dict:
+    """Read, align and write one subject (the CLI's unit of work); ``session``: see :class:`AlignSession`."""
     from .core.keypoints import read_points
 
     scan_path = Path(scan_path)
@@ -613,19 +690,22 @@ def run(scan_path: str | Path, template, out_dir: str | Path, settings: AlignSet
     if init_landmarks_path is not None:
         p = Path(init_landmarks_path)
         if p.suffix.lower() == ".ljson":
-            from .data import read_ljson
+            from .core.keypoints import read_ljson
 
             init = read_ljson(p, subject)
         else:
             init = read_points(p, subject)
         init = check_init_landmarks(init, template, p, subject)
-    result = align_scan(scan, scan_path, template, settings, init, calibration, detector, subject, log)
+    result = align_scan(scan, scan_path, template, settings, init, calibration, detector, subject, log,
+                        session=session)
     return write_outputs(result, scan, scan_path, template, Path(out_dir), settings, subject)
 
 
 def main_log(subject: str):
-    return lambda msg: print(f"realy-build align: {subject}: {msg}", file=sys.stderr, flush=True)
+    """The progress lines of one subject, through the ``realy_build.align`` logger (the CLI shows them)."""
+    return lambda msg: logger.info("%s: %s", subject, msg)
 
 
-__all__ = ["AlignSettings", "AlignResult", "AlignmentError", "DetectorUnavailable", "align_scan", "run", "lift",
+__all__ = ["AlignSettings", "AlignResult", "AlignSession", "AlignmentError", "DetectorUnavailable", "align_scan",
+           "run", "lift",
            "robust_similarity", "template_camera", "camera_in_scan", "candidate_cameras", "calibrate"]

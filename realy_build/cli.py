@@ -1,7 +1,9 @@
-"""realy-build: build REALY-style benchmarks, one subcommand per stage.
+"""realy-build: build REALY-style benchmarks, one subcommand per stage (synth, align, wrap, masks)
+and the main job (demo, in :mod:`realy_build.demo`).
 
 Each subcommand is a pair of plain functions in :data:`SUBCOMMANDS`: ``add_arguments(parser)`` and
-``run(args) -> exit code``. Adding a stage (align, wrap, masks, render) is one more entry.
+``run(args) -> exit code``. Adding a subcommand is one more entry. Rendering has its own entry point,
+``realy-render`` (:mod:`realy_build.render`).
 """
 
 from __future__ import annotations
@@ -10,10 +12,13 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
+from .core.console import configure_logging
 from .core.errors import InputError
+from .demo import DEMO_DESCRIPTION, add_demo_arguments, run_demo
+from .template_masks import FACE_MARGIN_MM
 
 EXIT_OK = 0
 EXIT_INPUT_ERROR = 2
@@ -47,6 +52,9 @@ The same seed gives byte-identical files.
 
 
 def add_synth_arguments(p: argparse.ArgumentParser) -> None:
+    from .synth import SynthOptions
+
+    d = SynthOptions()
     p.add_argument("--template", default="hifi3d",
                    help="'hifi3d' (REALY's template, needs --realy-data), 'menpo3d' (fetched from PyPI into a "
                         "cache) or a path to an OBJ/PLY template (default: %(default)s)")
@@ -61,11 +69,11 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", "--subjects", type=int, default=10, metavar="N",
                    help="number of subjects (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default: %(default)s)")
-    p.add_argument("--noise-mm", type=float, default=0.0, metavar="X",
+    p.add_argument("--noise-mm", type=float, default=d.noise_mm, metavar="X",
                    help="Gaussian scan noise along the normal, standard deviation in mm (default: %(default)s)")
-    p.add_argument("--holes", type=int, default=0, metavar="K",
+    p.add_argument("--holes", type=int, default=d.holes, metavar="K",
                    help="random disk-shaped holes per scan (default: %(default)s)")
-    p.add_argument("--density", type=int, default=3, metavar="D",
+    p.add_argument("--density", type=int, default=d.density, metavar="D",
                    help="split each face edge into D segments: ~D^2 x the template's face vertices "
                         "(default: %(default)s, about 9x)")
     p.add_argument("--predictions", type=Path, metavar="DIR",
@@ -77,14 +85,15 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    from .core.mesh_io import write_text_atomic
-    from .synth import SYNTH_JSON, SynthOptions, generate_benchmark, load_synth_inputs, make_sample_predictions
+    from .core.fileio import write_text_atomic
+    from .data import load_template_inputs
+    from .synth import SYNTH_JSON, SynthOptions, generate_benchmark, make_sample_predictions
     from .template_masks import plot_template_masks, save_template_masks
 
     t0 = time.perf_counter()
-    inputs = load_synth_inputs(args.template, args.template_keypoints, args.realy_data, args.masks)
+    inputs = load_template_inputs(args.template, args.template_keypoints, args.realy_data, args.masks)
     options = SynthOptions(density=args.density, noise_mm=args.noise_mm, holes=args.holes,
-                           mm_per_unit=inputs.units_mm)
+                           mm_per_unit=inputs.known_mm_per_unit)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     save_template_masks(inputs.masks, out / "template_masks")
@@ -139,44 +148,37 @@ def _add_template_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_wrap_arguments(p: argparse.ArgumentParser) -> None:
+    from .wrap import WrapOptions
+
+    d = WrapOptions()
     p.add_argument("--scan", type=Path, required=True, help="the aligned scan S_H (OBJ or PLY)")
     _add_template_arguments(p)
     p.add_argument("--scan-landmarks", type=Path, required=True, metavar="FILE",
                    help="3D landmarks on the scan, one 'x y z' row per template keypoint")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--subject", default=None, help="subject id for messages and the report (default: scan stem)")
-    p.add_argument("--mm-per-unit", type=float, default=1.0, metavar="X",
+    p.add_argument("--mm-per-unit", type=float, default=d.mm_per_unit, metavar="X",
                    help="millimetres per scan unit (default: %(default)s)")
-    p.add_argument("--flag-threshold-mm", type=float, default=0.2, metavar="X",
+    p.add_argument("--flag-threshold-mm", type=float, default=d.flag_threshold_mm, metavar="X",
                    help="flag subjects whose wrap error exceeds this (default: %(default)s, the paper's cut)")
-    p.add_argument("--face-margin-mm", type=float, default=12.0, metavar="X",
+    p.add_argument("--face-margin-mm", type=float, default=FACE_MARGIN_MM, metavar="X",
                    help="the fitted facial region: the four regions plus this margin (default: %(default)s)")
-
-
-def _facial_faces(inputs, margin_mm: float):
-    import numpy as np
-
-    from .synth import face_part, mm_per_unit_from_keypoints
-
-    mpu = inputs.units_mm or mm_per_unit_from_keypoints(inputs.keypoints)
-    out = np.zeros(inputs.mesh.n_faces, dtype=bool)
-    out[face_part(inputs.mesh, inputs.masks, margin_mm / mpu)] = True
-    return out
 
 
 def run_wrap(args: argparse.Namespace) -> int:
     from .core.keypoints import read_points
-    from .data import read_mesh
-    from .synth import load_synth_inputs
+    from .core.mesh import read_mesh
+    from .data import load_template_inputs
+    from .template_masks import face_part_mask
     from .wrap import WrapOptions, wrap, write_wrap_outputs
 
     subject = args.subject or Path(args.scan).stem
-    inputs = load_synth_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
+    inputs = load_template_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
     scan = read_mesh(args.scan, subject)
     landmarks = read_points(args.scan_landmarks, subject)
     options = WrapOptions(mm_per_unit=args.mm_per_unit, flag_threshold_mm=args.flag_threshold_mm)
-    result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, landmarks,
-                  _facial_faces(inputs, args.face_margin_mm), options, subject=subject,
+    facial = face_part_mask(inputs.mesh, inputs.masks, inputs.mm_per_unit, args.face_margin_mm)
+    result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, landmarks, facial, options, subject=subject,
                   landmarks_path=args.scan_landmarks)
     result.report["template"] = inputs.name
     result.report["facial_region"] = ("template masks from " + str(args.template_masks) if args.template_masks
@@ -185,8 +187,10 @@ def run_wrap(args: argparse.Namespace) -> int:
     write_wrap_outputs(result, Path(args.out))
     r = result.report
     print(f"wrap {subject}: wrap error {r['wrap_error_mm']:.4f} mm (median {r['median_mm']:.4f}, p95 "
-          f"{r['p95_mm']:.4f}) over {r['n_scan_vertices']} scan vertices; landmarks {r['landmark_error_mm']['mean']:.2f} mm;"
-          f" {r['spike_removal']['spikes']} spike(s), {r['spike_removal']['moved']} vertices moved; {r['seconds']:.1f} s"
+          f"{r['p95_mm']:.4f}) over {r['n_scan_vertices']} scan vertices; "
+          f"landmarks {r['landmark_error_mm']['mean']:.2f} mm;"
+          f" {r['spike_removal']['spikes']} spike(s), {r['spike_removal']['moved']} vertices moved;"
+          f" {r['seconds']:.1f} s"
           + ("; FLAGGED" if r["flagged"] else "") + f" -> {args.out}")
     return 3 if r["flagged"] else EXIT_OK
 
@@ -209,7 +213,7 @@ keypoints. Silhouette points (jaw, face oval) are left out of the solve.
 
 Written in OUT (one scan) or OUT/<subject>/ (several): aligned.obj with its material and
 texture (aligned = scale * R @ x + t for every scan vertex x; inputs untouched), alignment.json
-(scale, R, t, metrical_scale = scan-unit-mm / scale = mm per aligned unit, the 2D and lifted 3D
+(scale, R, t, mm_per_unit = scan-unit-mm / scale = mm per aligned unit, the 2D and lifted 3D
 landmarks, per-iteration residuals and changes), frontal.png (the last frontal render, landmarks
 drawn: green used, red rejected). A subject that fails (no face from any orientation, no
 convergence, an implausible fit, bad input) gets a one-line error and nothing written; the
@@ -218,6 +222,9 @@ others go on. Exit code 1 when any subject failed, 2 for a bad argument.
 
 
 def add_align_arguments(p: argparse.ArgumentParser) -> None:
+    from .align import AlignSettings
+
+    d = AlignSettings()  # the defaults live in the settings dataclass
     p.add_argument("--scan", type=Path, required=True, nargs="+", metavar="SCAN",
                    help="raw scan(s): OBJ with MTL + texture (or PLY with vertex colours; any mesh with --shaded)")
     _add_template_arguments(p)
@@ -226,32 +233,34 @@ def add_align_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-landmarks", type=Path, metavar="FILE",
                    help="the scan's own 3D landmarks for the start ('x y z' rows or .ljson; 68 iBUG or the "
                         "template's keypoint count); with several scans, FILE may contain {subject}")
-    p.add_argument("--detector", choices=("mediapipe", "dlib"), default="mediapipe",
+    p.add_argument("--detector", choices=("mediapipe", "dlib"), default=d.detector,
                    help="2D landmark detector (default: %(default)s)")
     p.add_argument("--calibration", type=Path, metavar="FILE",
                    help="MediaPipe-to-template mapping (JSON faces/bary or one vertex index per line) instead of "
                         "the automatic calibration")
     p.add_argument("--shaded", action="store_true", help="render without the texture (plain skin shading)")
-    p.add_argument("--resolution", type=int, default=512, metavar="PX",
+    p.add_argument("--resolution", type=int, default=d.resolution, metavar="PX",
                    help="side of the frontal image (default: %(default)s)")
-    p.add_argument("--max-iterations", type=int, default=10, metavar="N", help="(default: %(default)s)")
-    p.add_argument("--tol-rotation-deg", type=float, default=0.2, metavar="X", help="(default: %(default)s)")
-    p.add_argument("--tol-translation-mm", type=float, default=0.3, metavar="X", help="(default: %(default)s)")
-    p.add_argument("--tol-scale", type=float, default=0.003, metavar="X",
+    p.add_argument("--max-iterations", type=int, default=d.max_iterations, metavar="N", help="(default: %(default)s)")
+    p.add_argument("--tol-rotation-deg", type=float, default=d.tol_rotation_deg, metavar="X",
+                   help="(default: %(default)s)")
+    p.add_argument("--tol-translation-mm", type=float, default=d.tol_translation_mm, metavar="X",
+                   help="(default: %(default)s)")
+    p.add_argument("--tol-scale", type=float, default=d.tol_scale, metavar="X",
                    help="relative change of the scale (default: %(default)s)")
-    p.add_argument("--scan-unit-mm", type=float, default=1.0, metavar="X",
+    p.add_argument("--scan-unit-mm", dest="scan_mm_per_unit", type=float, default=d.scan_mm_per_unit, metavar="X",
                    help="millimetres per unit of the raw scan (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
 
 
 def run_align(args: argparse.Namespace) -> int:
-    from .align import AlignmentError, AlignSettings, main_log, run
+    from .align import AlignmentError, AlignSession, AlignSettings, main_log, run
     from .data import load_template
     from .landmarks import DetectorUnavailable, get_detector
 
     checks = [(args.resolution >= 64, "--resolution must be at least 64"),
               (args.max_iterations >= 1, "--max-iterations must be at least 1"),
-              (args.scan_unit_mm > 0, "--scan-unit-mm must be positive"),
+              (args.scan_mm_per_unit > 0, "--scan-unit-mm must be positive"),
               (min(args.tol_rotation_deg, args.tol_translation_mm, args.tol_scale) > 0, "tolerances must be positive")]
     for ok, msg in checks:
         if not ok:
@@ -260,7 +269,7 @@ def run_align(args: argparse.Namespace) -> int:
     template = load_template(args.template, args.realy_data, args.template_keypoints)
     settings = AlignSettings(detector=args.detector, resolution=args.resolution, max_iterations=args.max_iterations,
                              tol_rotation_deg=args.tol_rotation_deg, tol_translation_mm=args.tol_translation_mm,
-                             tol_scale=args.tol_scale, shaded=args.shaded, scan_unit_mm=args.scan_unit_mm)
+                             tol_scale=args.tol_scale, shaded=args.shaded, scan_mm_per_unit=args.scan_mm_per_unit)
     try:
         detector = get_detector(args.detector)
     except DetectorUnavailable as exc:
@@ -268,6 +277,7 @@ def run_align(args: argparse.Namespace) -> int:
         return EXIT_INPUT_ERROR
     scans = list(args.scan)
     failed = []
+    session = AlignSession(settings, detector)  # one Blender scene and one detector for the batch
     try:
         for k, scan in enumerate(scans, 1):
             subject = Path(scan).stem
@@ -277,17 +287,18 @@ def run_align(args: argparse.Namespace) -> int:
                 init = Path(str(args.init_landmarks).replace("{subject}", subject))
             log = (lambda msg: None) if args.quiet else main_log(subject)
             try:
-                doc = run(scan, template, out, settings, init, args.calibration, subject, log, detector)
+                doc = run(scan, template, out, settings, init, args.calibration, subject, log, session=session)
             except (InputError, AlignmentError) as exc:
                 print(f"realy-build align: [{k}/{len(scans)}] FAILED {exc.line()}", file=sys.stderr, flush=True)
                 failed.append(subject)
                 continue
             last = doc["iterations"][-1]
             print(f"align [{k}/{len(scans)}] {subject}: scale {doc['scale']:.6g}, metrical scale "
-                  f"{doc['metrical_scale']:.6g} mm/unit, {len(doc['iterations'])} iterations, median landmark residual "
+                  f"{doc['mm_per_unit']:.6g} mm/unit, {len(doc['iterations'])} iterations, median landmark residual "
                   f"{last['median_residual_mm']:.2f} mm ({last['inliers']} inliers), {doc['seconds']:.1f} s -> {out}",
                   flush=True)
     finally:
+        session.close()
         detector.close()
     if len(scans) > 1 or failed:
         print(f"align: {len(scans) - len(failed)} of {len(scans)} aligned" +
@@ -319,263 +330,23 @@ def add_masks_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_masks(args: argparse.Namespace) -> int:
-    from .data import read_mesh
+    from .core.mesh import read_mesh
+    from .data import load_template_inputs
     from .masks import transfer, write_subject
-    from .synth import load_synth_inputs
 
-    inputs = load_synth_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
+    inputs = load_template_inputs(args.template, args.template_keypoints, args.realy_data, args.template_masks)
     scan = read_mesh(args.scan, args.subject)
     retopo = read_mesh(args.retopo, args.subject)
     if retopo.n_vertices != inputs.mesh.n_vertices or retopo.n_faces != inputs.mesh.n_faces:
-        from .core.errors import InputError as _E
-
-        raise _E(f"S_L has {retopo.n_vertices} vertices / {retopo.n_faces} faces, the template "
-                 f"{inputs.mesh.n_vertices} / {inputs.mesh.n_faces}: not the template's topology", args.retopo,
-                 args.subject)
+        raise InputError(f"S_L has {retopo.n_vertices} vertices / {retopo.n_faces} faces, the template "
+                         f"{inputs.mesh.n_vertices} / {inputs.mesh.n_faces}: not the template's topology",
+                         args.retopo, args.subject)
     result = transfer(scan, retopo, inputs.masks, inputs.keypoint_def.evaluate(retopo.vertices, retopo.faces),
                       args.subject)
     write_subject(Path(args.out), args.subject, scan, result)
     counts = ", ".join(f"{r} {v.size}" for r, v in result.region_vertices.items())
     print(f"masks {args.subject}: {counts} scan vertices -> {args.out}")
     return EXIT_OK
-
-
-# -------------------------------------------------------------------------------------- demo
-
-DEMO_DESCRIPTION = """\
-The main job on a built-in default: build a small synthetic REALY benchmark, make predictions
-of two kinds, and evaluate them region by region with realy-eval (printed tables and plots).
-
-Template: REALY's HIFI3D when --realy-data points at REALY's public data/ folder (or REALY_DATA
-is set); otherwise the menpo3d mean face (68 keypoints), fetched once from PyPI into a cache.
-The menpo3d template is in micrometres; the demo rescales it to REALY's normalised space
-(about 9.7 mm per unit, as HIFI3D), where the evaluation's thresholds were tuned.
-
-Written under OUT:
-  benchmark/            the synthetic REALY layout and its exact ground truth (realy-build synth)
-  topology/             the template as a prediction topology: <name>.obj + <name>.txt
-  predictions/perturbed S_L plus a smooth ~1.5 mm error, each in a random frame
-  predictions/mean      the template itself (a "mean face" method)
-  eval_perturbed/, eval_mean/   realy-eval outputs: REALY_error.txt, results, plots, error maps
-  render/james/         the five REALY views of the sample scan (menpo3d's textured head "james",
-                        millimetres, y up): RGB, depth EXR, mask, cameras, lights, views.json and
-                        crop512/ (realy_build/render.py with render_configs/realy.toml)
-  align/raw/            james in a seeded random pose and scale (a "raw scan")
-  align/james/          realy-build align of that raw scan to the menpo3d template from scratch:
-                        aligned.obj (+ texture), alignment.json, frontal.png (landmarks drawn)
-  wrap/james/           the menpo3d template wrapped onto the aligned james (its own 68 landmarks
-                        carried through the transforms guide the wrap): retopo.obj,
-                        wrap_report.json, wrap_heatmap.png
-  wrap/layout/          james's REALY layout: keypoints and the four scan regions (masks stage)
-"""
-
-#: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
-DEMO_MM_PER_UNIT = 9.71
-
-
-def add_demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: %(default)s)")
-    p.add_argument("--realy-data", type=Path, metavar="DIR", default=None,
-                   help="REALY's public data/ folder: use the HIFI3D template (default: $REALY_DATA, else menpo3d)")
-    p.add_argument("-n", "--subjects", type=int, default=3, metavar="N", help="subjects (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    p.add_argument("--density", type=int, default=None, metavar="D",
-                   help="scan density: each template edge split into D (default: 2 for HIFI3D, 1 for the "
-                        "denser menpo3d template)")
-    p.add_argument("--workers", type=int, default=2, help="subjects evaluated in parallel (default: %(default)s)")
-    p.add_argument("--render-config", default="realy", metavar="PRESET",
-                   help="render preset or TOML for the sample scan's views (default: %(default)s)")
-    p.add_argument("--render-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a render config key, e.g. --render-set cycles.samples=8 (repeatable)")
-    p.add_argument("--no-render", action="store_true", help="skip rendering the sample scan")
-    p.add_argument("--no-align", action="store_true",
-                   help="skip aligning the sample scan from a random pose (the wrap then uses its landmarks)")
-    p.add_argument("--no-wrap", action="store_true", help="skip wrapping the template onto the sample scan")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def _render_sample(args: argparse.Namespace, out: Path) -> int:
-    """Render the five views of menpo3d's textured head scan, in this process (bpy wheel) or,
-    without the wheel, with a ``blender`` binary."""
-    import importlib.util
-    import shutil
-    import subprocess
-
-    from .data import menpo3d_data_dir
-
-    scan = menpo3d_data_dir() / "james.obj"
-    sets = list(args.render_set)
-    print(f"\n== rendering the sample scan {scan.name} ({args.render_config} preset)", flush=True)
-    if importlib.util.find_spec("bpy") is not None:
-        from .render import main as render_main
-
-        return render_main(["--mesh", str(scan), "--config", args.render_config, "--out", str(out),
-                            "--seed", str(args.seed), *sum((["--set", x] for x in sets), [])]
-                           + (["--quiet"] if args.quiet else []))
-    blender = shutil.which("blender")
-    if blender is None:
-        print("demo: no bpy module and no blender binary: skipping the rendering (pip install bpy==5.0.1)")
-        return 0
-    cmd = [blender, "-b", "--factory-startup", "-P", str(Path(__file__).with_name("render.py")), "--",
-           "--mesh", str(scan), "--config", args.render_config, "--out", str(out), "--seed", str(args.seed),
-           *sum((["--set", x] for x in sets), [])]
-    return subprocess.run(cmd, stdout=subprocess.DEVNULL).returncode
-
-
-def _align_sample(args: argparse.Namespace, out: Path):
-    """Put menpo3d's textured head scan (james) in a seeded random pose and scale, then align it to
-    the menpo3d template from scratch (automatic start, MediaPipe). Returns (alignment document,
-    applied similarity) or None when the alignment could not run or failed."""
-    import importlib.util
-
-    import numpy as np
-
-    from .align import AlignmentError, AlignSettings, run, write_posed_copy
-    from .core.transforms import random_pose
-    from .data import load_template, menpo3d_data_dir
-    from .landmarks import DetectorUnavailable
-
-    print("\n== aligning the sample scan james from a random pose (render -> detect -> lift -> solve)", flush=True)
-    if importlib.util.find_spec("bpy") is None:
-        print("demo: align skipped: it renders in-process and needs the bpy wheel (pip install bpy==5.0.1)")
-        return None
-    folder = menpo3d_data_dir()
-    rng = np.random.default_rng([args.seed, 5])
-    applied = random_pose(rng)
-    raw = write_posed_copy(folder / "james.obj", applied, out / "align" / "raw" / "james.obj")
-    settings = AlignSettings(scan_unit_mm=1.0 / applied.scale)  # james is in mm; the raw copy is scaled
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(f"align james: {msg}", flush=True))
-    try:
-        doc = run(raw, load_template("menpo3d"), out / "align" / "james", settings, None, None,
-                  "james", log)
-    except (DetectorUnavailable, AlignmentError, InputError) as exc:
-        line = exc.line() if hasattr(exc, "line") else str(exc)
-        print(f"demo: align failed: {line}", file=sys.stderr)
-        return None
-    last = doc["iterations"][-1]
-    print(f"align james: applied scale {applied.scale:.3f}, recovered scale {doc['scale']:.6g} (metrical scale "
-          f"{doc['metrical_scale']:.6g} mm/unit), {len(doc['iterations'])} iterations, median landmark residual "
-          f"{last['median_residual_mm']:.2f} mm, {doc['seconds']:.0f} s -> {out / 'align' / 'james'}", flush=True)
-    return doc, applied
-
-
-def _wrap_sample(out: Path, aligned=None) -> int:
-    """Wrap menpo3d's template onto its real head scan (james) and carry the region masks and
-    keypoints to the scan. ``aligned``: the result of :func:`_align_sample` (the scan as the
-    alignment stage posed it); without it, james aligned by its ground-truth landmarks."""
-    import numpy as np
-
-    from .core.transforms import Similarity, umeyama
-    from .data import menpo3d_data_dir, read_ljson, read_mesh
-    from .masks import transfer, write_subject
-    from .synth import load_synth_inputs
-    from .template_masks import save_template_masks
-    from .wrap import WrapOptions, plot_wrap_heatmap, wrap, write_wrap_outputs
-
-    folder = menpo3d_data_dir()
-    inputs = load_synth_inputs("menpo3d", None, None, None)
-    james = read_mesh(folder / "james.obj", "james")
-    landmarks = read_ljson(folder / "james.ljson", "james")
-    if aligned is not None:
-        doc, applied = aligned
-        print("\n== wrapping the menpo3d template onto the sample scan james (as the align stage posed it)",
-              flush=True)
-        rec = Similarity(doc["scale"], np.array(doc["R"]), np.array(doc["t"]))
-        align = rec.compose(applied)  # james (mm) -> the template's frame, through the raw pose
-        source = "realy-build align from a random pose (align/james/alignment.json)"
-        mm_per_unit = float(doc["metrical_scale"])
-    else:
-        print("\n== wrapping the menpo3d template onto the sample scan james (aligned by its landmarks)", flush=True)
-        align = umeyama(landmarks, inputs.keypoints, with_scale=True)  # james (mm) -> the template's frame
-        source = "james.ljson ground-truth landmarks onto template.ljson"
-        mm_per_unit = 1.0 / align.scale
-    # the wrap's landmark term: james' own 68 landmarks (a dataset's sparse keypoints), carried along
-    scan = james.copy(align.apply(james.vertices))
-    facial = _facial_faces(inputs, 12.0)
-    result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, align.apply(landmarks), facial,
-                  WrapOptions(mm_per_unit=mm_per_unit), subject="james")
-    result.report["alignment"] = {"s": float(align.scale), **align.to_json(), "from": source}
-    wrap_dir = out / "wrap" / "james"
-    write_wrap_outputs(result, wrap_dir)
-    retopo_kp = inputs.keypoint_def.evaluate(result.retopo.vertices, result.retopo.faces)
-    plot_wrap_heatmap(scan, result.retopo, facial, retopo_kp, mm_per_unit, wrap_dir / "wrap_heatmap.png", "james: ")
-    save_template_masks(inputs.masks, out / "wrap" / "template_masks")
-    tr = transfer(scan, result.retopo, inputs.masks, retopo_kp, "james")
-    write_subject(out / "wrap" / "layout", "james", scan, tr)
-    r = result.report
-    print(f"wrap james: wrap error {r['wrap_error_mm']:.3f} mm (median {r['median_mm']:.3f}) over "
-          f"{r['n_scan_vertices']} scan vertices, {r['seconds']:.0f} s; regions on the scan: "
-          + ", ".join(f"{k} {v.size}" for k, v in tr.region_vertices.items()) + f" vertices -> {out / 'wrap'}")
-    return 3 if r["flagged"] else 0
-
-
-def _write_topology(mesh, keypoint_def, folder: Path, name: str) -> tuple[Path, Path]:
-    """The template as a prediction topology: OBJ plus a REALY barycentric keypoint file."""
-    from .core.mesh_io import write_obj, write_text_atomic
-
-    obj = folder / f"{name}.obj"
-    write_obj(obj, mesh, precision=8)
-    rows = [[int(t), float(w[0]), float(w[1])] for t, w in zip(keypoint_def.triangles, keypoint_def.weights)]
-    write_text_atomic(obj.with_suffix(".txt"), json.dumps(rows))
-    return obj, obj.with_suffix(".txt")
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    import os
-
-    from eval.cli import main as eval_main
-
-    from .synth import SynthOptions, generate_benchmark, load_synth_inputs, make_sample_predictions
-    from .template_masks import plot_template_masks, save_template_masks
-
-    t0 = time.perf_counter()
-    realy_data = args.realy_data or (Path(os.environ["REALY_DATA"]) if os.environ.get("REALY_DATA") else None)
-    template = "hifi3d" if realy_data is not None else "menpo3d"
-    print(f"demo: template {template}" + (f" from {realy_data}" if realy_data else " (menpo3d 0.8.6 data, cached)"))
-    inputs = load_synth_inputs(template, None, realy_data, None)
-    mesh = inputs.mesh
-    if inputs.units_mm is not None:  # menpo3d: micrometres -> REALY's normalised units
-        mesh = mesh.copy(mesh.vertices * (inputs.units_mm / DEMO_MM_PER_UNIT))
-    out = Path(args.out)
-    bench = out / "benchmark"
-    save_template_masks(inputs.masks, bench / "template_masks")
-    plot_template_masks(mesh, inputs.masks, bench / "template_masks.png",
-                        inputs.keypoint_def.evaluate(mesh.vertices, mesh.faces))
-    density = args.density or (2 if template == "hifi3d" else 1)
-    options = SynthOptions(density=density, mm_per_unit=DEMO_MM_PER_UNIT if inputs.units_mm else None)
-    truths = generate_benchmark(mesh, inputs.keypoint_def, inputs.masks, bench, args.subjects, args.seed, options,
-                                template_name=inputs.name, progress=not args.quiet)
-    name = "HIFI3D" if template == "hifi3d" else "menpo3d_template"
-    if template == "hifi3d":
-        topo_obj = realy_data / "HIFI3D.obj"
-    else:
-        topo_obj, _ = _write_topology(mesh, inputs.keypoint_def, out / "topology", name)
-    codes = {}
-    for kind in ("perturbed", "mean"):
-        pred_dir = out / "predictions" / kind
-        make_sample_predictions(truths, mesh, pred_dir, kind=kind, seed=args.seed)
-        print(f"\n== method '{kind}': " + ("S_L plus a smooth ~1.5 mm error" if kind == "perturbed"
-                                          else "the template (a mean face)"), flush=True)
-        eval_args = ["--REALY_HIFI3D_keypoints", str(bench / "REALY_HIFI3D_keypoints"),
-                     "--REALY_scan_region", str(bench / "REALY_scan_region"), "--prediction", str(pred_dir),
-                     "--template_topology", str(topo_obj), "--scale_path", str(bench / "metrical_scale.txt"),
-                     "--save", str(out / f"eval_{kind}"), "--workers", str(args.workers)]
-        codes[kind] = eval_main(eval_args + (["--quiet"] if args.quiet else []))
-    if not args.no_render:
-        codes["render"] = _render_sample(args, out / "render" / "james")
-    aligned = None
-    if not args.no_align:
-        aligned = _align_sample(args, out)
-        codes["align"] = 0 if aligned is not None else 1
-    if not args.no_wrap:
-        codes["wrap"] = _wrap_sample(out, aligned)
-    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs under {out}: "
-          f"eval_perturbed/ and eval_mean/ (REALY_error.txt, results.json/.csv, summary.txt, "
-          f"per_region_errors.png, error_histogram.png, error_maps/), benchmark/template_masks.png"
-          + ("" if args.no_render else ", render/james/ (views.json, view_NN_*.png/.exr/.json, crop512/)")
-          + ("" if args.no_align else ", align/james/ (aligned.obj, alignment.json, frontal.png)")
-          + ("" if args.no_wrap else ", wrap/ (james: retopo.obj, wrap_report.json, wrap_heatmap.png; layout/)"))
-    return max(codes.values())
 
 
 # -------------------------------------------------------------------------------------- main
@@ -591,7 +362,8 @@ SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "wrap": (add_wrap_arguments, run_wrap, "wrap the template onto an aligned scan (S_L)", WRAP_DESCRIPTION),
     "masks": (add_masks_arguments, run_masks, "carry region masks and keypoints from S_L to the scan",
               MASKS_DESCRIPTION),
-    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth, evaluation, rendering, wrapping", DEMO_DESCRIPTION),
+    "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth, evaluation, rendering, wrapping",
+             DEMO_DESCRIPTION),
 }
 
 
@@ -602,12 +374,33 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=summary, description=description,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         add_arguments(p)
+        p.add_argument("-v", "--verbose", action="count", default=0, help="more detail (debug messages)")
         p.set_defaults(_run=run)
     return parser
 
 
+def _renderer():
+    """The render stage's shaded renderer when bpy can be imported, else None."""
+    import importlib.util
+
+    if importlib.util.find_spec("bpy") is None:
+        return None
+    from .rendering.scene import render_shaded
+
+    return render_shaded
+
+
+def realy_eval(argv: list[str] | None = None) -> int:
+    """The ``realy-eval`` command: :func:`realy_eval.cli.main` with the render stage's renderer for
+    the basis figure (the evaluation package itself never imports a stage)."""
+    from realy_eval.cli import main as eval_main
+
+    return eval_main(argv, renderer=_renderer())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging(f"realy-build {args.command}", quiet=getattr(args, "quiet", False), verbose=args.verbose)
     try:
         return int(args._run(args))
     except InputError as exc:

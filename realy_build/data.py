@@ -2,7 +2,7 @@
 
 * ``"hifi3d"``: REALY's template (``HIFI3D.obj`` + 85 barycentric keypoints ``HIFI3D.txt``) from
   REALY's public ``data/`` folder, passed as ``realy_data``. Its units are REALY's normalised scan
-  space (each subject has its own metrical scale), so ``units_mm`` is None.
+  space (each subject has its own metrical scale), so ``mm_per_unit`` is None.
 * ``"menpo3d"``: the mean face ``template.ply`` + 68 iBUG landmarks ``template.ljson`` shipped in the
   menpo3d 0.8.6 source package (BSD-3). :func:`menpo3d_data_dir` fetches it once into a cache.
 * a path to an OBJ/PLY plus a keypoint file (REALY barycentric JSON, vertex indices, or ``x y z`` rows).
@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
@@ -19,13 +18,17 @@ import tarfile
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 import numpy as np
 
 from .core.errors import InputError
+from .core.face import mm_per_unit_from_keypoints
 from .core.geometry import SurfaceQuery
-from .core.keypoints import BarycentricKeypoints, read_keypoint_definition, read_points
-from .core.mesh_io import Mesh, read_mesh, read_obj, read_ply  # noqa: F401 (read_ply, read_mesh re-exported)
+from .core.keypoints import BarycentricKeypoints, read_keypoint_definition, read_ljson, read_points
+from .core.mesh import Mesh, read_mesh
+from .core.obj import read_obj
+from .core.ply import read_ply
 
 MENPO3D_VERSION = "0.8.6"
 MENPO3D_FILES = ("template.ply", "template.ljson", "james.obj", "james.obj.mtl", "james.jpg", "james.ljson")
@@ -37,67 +40,10 @@ ENV_CACHE = "REALY_CACHE"
 #: unit, inside the adult range (~85-100 mm); the face is ~150,000 units (150 mm) wide.
 MENPO3D_MM_PER_UNIT = 1e-3
 
-#: Label groups of menpo's ljson files, in the order that gives iBUG-68 point order.
-_LJSON_GROUP_ORDER = (
-    ("jaw", "chin"),
-    ("left_eyebrow", "leyebrow"),
-    ("right_eyebrow", "reyebrow"),
-    ("nose",),
-    ("left_eye", "leye"),
-    ("right_eye", "reye"),
-    ("mouth",),
-)
-
-
-# ------------------------------------------------------------------------------------------ PLY
-
-def read_ljson(path: str | Path, subject: str | None = None) -> np.ndarray:
-    """Read 68 landmarks (68, 3) in iBUG order from a menpo ``.ljson`` file.
-
-    Point order is rebuilt from the label groups (jaw/chin, left/right eyebrow, nose, left/right
-    eye, mouth, in that order, each with a ``mask`` of point indices), so both menpo's iBUG-ordered
-    ``template.ljson`` and the grouped ``james.ljson`` come out in iBUG-68 order.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("landmark file not found", path, subject)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        groups = doc["groups"] if "groups" in doc else {"": doc}
-        group = next(iter(groups.values()))
-        pts = np.asarray(group["landmarks"]["points"], dtype=np.float64)
-        labels = {str(lb["label"]).lower(): [int(i) for i in lb["mask"]] for lb in group.get("labels", [])}
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, StopIteration, AttributeError) as exc:
-        raise InputError(f"not a menpo ljson landmark file ({exc.__class__.__name__}: {exc})", path, subject) from None
-    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
-        raise InputError(f"landmark points have shape {pts.shape}, expected (68, 3)", path, subject)
-    if pts.shape[1] == 2:
-        raise InputError("2D landmarks; a template needs 3D points", path, subject)
-    order = None
-    if labels:
-        masks = []
-        for names in _LJSON_GROUP_ORDER:
-            hit = next((labels[n] for n in names if n in labels), None)
-            if hit is None:
-                masks = None
-                break
-            masks.append(hit)
-        if masks is not None:
-            order = np.concatenate([np.asarray(m, dtype=np.int64) for m in masks])
-    if order is None:
-        order = np.arange(pts.shape[0])
-    if order.size != 68 or sorted(order.tolist()) != list(range(pts.shape[0])) or pts.shape[0] != 68:
-        raise InputError(f"expected 68 iBUG landmarks in groups jaw..mouth, got {pts.shape[0]} points", path, subject)
-    pts = pts[order]
-    if not np.isfinite(pts).all():
-        raise InputError("landmarks contain NaN or infinite values (missing points?)", path, subject)
-    return pts
-
-
 # --------------------------------------------------------------------------------------- menpo3d
 
 
-def _cache_dir(cache_dir: str | Path | None) -> Path:
+def cache_root(cache_dir: str | Path | None) -> Path:
     if cache_dir is not None:
         return Path(cache_dir)
     env = os.environ.get(ENV_CACHE)
@@ -108,51 +54,81 @@ def _complete(folder: Path) -> bool:
     return all((folder / f).is_file() and (folder / f).stat().st_size > 0 for f in MENPO3D_FILES)
 
 
+#: The menpo3d source package the data files come from, pinned by version and by its sha256 (the
+#: file PyPI serves as ``menpo3d-0.8.6.tar.gz``, 3,809,590 bytes, downloaded 2026-12-15).
+MENPO3D_SDIST = f"menpo3d-{MENPO3D_VERSION}.tar.gz"
+MENPO3D_SHA256 = "96ad2c8b55b74e026cdc190cf6b1564ad7c8e6c53976cf897d6a1bf4940f084a"
+
+
+def _by_hand(final: Path) -> str:
+    """How to provide the data without the download (the end of every fetch error)."""
+    return (f"to provide it by hand, put {', '.join(MENPO3D_FILES)} from menpo3d/data/ of {MENPO3D_SDIST} "
+            f"(sha256 {MENPO3D_SHA256}) into {final}, or set {ENV_MENPO3D_DATA} to a folder with them")
+
+
 def _pip_download(dest: Path) -> Path:
-    """Fetch menpo3d's source package with pip into ``dest``; return the tarball or an unpacked tree.
+    """Download menpo3d's pinned source package into ``dest`` with ``pip download``; return the tarball.
 
-    ``pip download`` keeps the tarball only after it has prepared the package metadata, and
-    menpo3d 0.8.6's ``setup.py`` cannot do that in pip's isolated build environment (it needs
-    numpy there), so pip exits with an error after downloading and unpacking the sdist. pip runs
-    with ``--no-clean`` and its temporary folder inside ``dest``; when no tarball was kept, the
-    unpacked source tree pip left there is used instead (same files, hash-checked by pip).
+    Runs ``python -m pip download --no-deps --no-binary :all: -r REQ -d DEST`` with this
+    interpreter, REQ pinning ``menpo3d==MENPO3D_VERSION --hash=sha256:MENPO3D_SHA256``, so pip uses
+    the machine's own index configuration and, in hash-checking mode, refuses a file with another
+    hash before preparing it. Raises :class:`InputError` when pip cannot run, fails (offline, index
+    unreachable) or reports a hash mismatch.
     """
+    import re
+
     dest.mkdir(parents=True, exist_ok=True)
-    pip_tmp = dest / "pip-tmp"
-    pip_tmp.mkdir(exist_ok=True)
-    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--no-binary", ":all:", "--no-clean",
-           f"menpo3d=={MENPO3D_VERSION}", "-d", str(dest), "--disable-pip-version-check"]
-    env = {**os.environ, "TMPDIR": str(pip_tmp), "TEMP": str(pip_tmp), "TMP": str(pip_tmp)}
+    req = dest.parent / "menpo3d-requirement.txt"
+    req.write_text(f"menpo3d=={MENPO3D_VERSION} --hash=sha256:{MENPO3D_SHA256}\n", encoding="utf-8")
+    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--no-binary", ":all:", "-r", str(req),
+           "-d", str(dest), "--disable-pip-version-check", "--no-input"]
+    what = f"pip download menpo3d=={MENPO3D_VERSION}"
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
     except (OSError, subprocess.TimeoutExpired) as exc:
-        raise InputError(f"cannot run pip to download menpo3d {MENPO3D_VERSION} ({exc}); set {ENV_MENPO3D_DATA} "
-                         f"to a folder with {', '.join(MENPO3D_FILES)}") from None
-    tarballs = sorted(dest.glob(f"menpo3d-{MENPO3D_VERSION}.tar.gz"))
-    if tarballs:
-        return tarballs[0]
-    trees = sorted(p.parents[2] for p in pip_tmp.glob("*/*/menpo3d/data/template.ply"))
-    if trees:
-        return trees[0]
-    lines = [ln for ln in (proc.stderr or proc.stdout or "").strip().splitlines() if ln.strip()]
-    last = next((ln.strip() for ln in reversed(lines) if ln.lstrip().startswith("ERROR")), lines[-1] if lines else "")
-    raise InputError(f"pip could not download menpo3d {MENPO3D_VERSION} (offline? pip said: {last[:160]}); set "
-                     f"{ENV_MENPO3D_DATA} to a folder with {', '.join(MENPO3D_FILES)}")
+        raise InputError(f"{what} could not run ({exc})") from None
+    tarball = dest / MENPO3D_SDIST
+    output = f"{proc.stdout or ''}\n{proc.stderr or ''}"
+    if "DO NOT MATCH THE HASHES" in output:
+        got = re.search(r"Got\s+([0-9a-fA-F]{64})", output)
+        raise _hash_mismatch(MENPO3D_SDIST, MENPO3D_SHA256, got.group(1).lower() if got else "(not reported by pip)")
+    if proc.returncode == 0 and tarball.is_file():
+        return tarball
+    lines = [ln.strip() for ln in (proc.stderr or proc.stdout or "").splitlines() if ln.strip()]
+    last = next((ln for ln in reversed(lines) if ln.startswith("ERROR")), lines[-1] if lines else "")
+    raise InputError(f"{what} failed (exit code {proc.returncode}; offline or index unreachable? pip said: "
+                     f"{last[:200] or 'nothing'})")
 
 
-def _copy_menpo3d_data(tree: Path, dest: Path) -> None:
-    """Copy the regular files of an unpacked sdist's ``menpo3d/data`` into ``dest`` (no links)."""
-    dest.mkdir(parents=True, exist_ok=True)
-    for src in sorted((tree / "menpo3d" / "data").iterdir()):
-        if src.is_file() and not src.is_symlink():
-            shutil.copyfile(src, dest / src.name)
-    licence = tree / "LICENSE.txt"
-    if licence.is_file() and not licence.is_symlink():
-        shutil.copyfile(licence, dest / licence.name)
+class _HashMismatch(InputError):
+    """The downloaded source package is not the pinned one."""
 
 
-def _extract_menpo3d_data(tarball: Path, dest: Path) -> None:
-    """Extract only regular files ``<root>/menpo3d/data/<name>`` (and the licence) into ``dest``, flat, no links."""
+def _hash_mismatch(name: str | Path, expected: str, got: str) -> InputError:
+    return _HashMismatch(f"sha256 mismatch: expected {expected}, got {got} (a different or tampered file; "
+                         "not extracted)", name)
+
+
+def _verify_sha256(path: Path, expected: str) -> None:
+    """Raise :class:`InputError` naming ``path``, the expected and the actual sha256 when they differ."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    except OSError as exc:
+        raise InputError(f"cannot read the menpo3d source package ({exc})", path) from None
+    if digest.hexdigest() != expected.lower():
+        raise _hash_mismatch(path, expected.lower(), digest.hexdigest())
+
+
+def _extract_menpo3d_data(tarball: Path, dest: Path, sha256: str | None = None) -> None:
+    """Check the tarball's sha256 (``sha256``, default :data:`MENPO3D_SHA256`), then extract only
+    regular files ``<root>/menpo3d/data/<name>`` (and the licence) into ``dest``, flat, no links.
+    A mismatch raises :class:`InputError` (file, expected and actual hash) before anything is written."""
+    _verify_sha256(tarball, MENPO3D_SHA256 if sha256 is None else sha256)
     dest.mkdir(parents=True, exist_ok=True)
     try:
         with tarfile.open(tarball, "r:gz") as tar:
@@ -181,8 +157,12 @@ def menpo3d_data_dir(cache_dir: str | Path | None = None) -> Path:
     """A folder with menpo3d 0.8.6's data files (template.ply/.ljson, james.obj/.mtl/.jpg/.ljson).
 
     Looks at ``$REALY_MENPO3D_DATA`` first, then ``<cache>/menpo3d-0.8.6/data`` (cache: argument,
-    ``$REALY_CACHE`` or ``~/.cache/realy-suite``); otherwise downloads the source package with pip
-    once and unpacks ``menpo3d/data/`` into the cache.
+    ``$REALY_CACHE`` or ``~/.cache/realy-suite``); otherwise downloads the pinned source package
+    (:data:`MENPO3D_SDIST`) once with ``pip download`` (:func:`_pip_download`), checks its sha256
+    against :data:`MENPO3D_SHA256`, extracts ``menpo3d/data/`` into a staging folder inside the
+    cache and renames it into place, so the cache never holds a partial copy. Offline and not
+    cached, it raises a one-line :class:`InputError`: what failed, where the cache is and how to
+    provide the files by hand.
     """
     env = os.environ.get(ENV_MENPO3D_DATA)
     if env:
@@ -191,23 +171,31 @@ def menpo3d_data_dir(cache_dir: str | Path | None = None) -> Path:
             missing = [f for f in MENPO3D_FILES if not (folder / f).is_file()]
             raise InputError(f"{ENV_MENPO3D_DATA} folder lacks {', '.join(missing)}", folder)
         return folder
-    root = _cache_dir(cache_dir)
+    root = cache_root(cache_dir)
     final = root / f"menpo3d-{MENPO3D_VERSION}" / "data"
     if _complete(final):
         return final
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the menpo3d cache folder ({exc.strerror or exc}); {_by_hand(final)}",
+                         root) from None
     with tempfile.TemporaryDirectory(prefix=".menpo3d-", dir=root) as tmp:
         tmp = Path(tmp)
-        tarball = _pip_download(tmp / "download")
+        try:
+            tarball = _pip_download(tmp / "download")
+        except _HashMismatch:
+            raise
+        except (InputError, OSError) as exc:
+            why = exc.problem if isinstance(exc, InputError) else str(exc)
+            raise InputError(f"menpo3d {MENPO3D_VERSION} data is not cached at {final} and downloading "
+                             f"{MENPO3D_SDIST} failed: {why}; {_by_hand(final)}") from None
         staged = tmp / "data"
-        if tarball.is_dir():
-            _copy_menpo3d_data(tarball, staged)
-        else:
-            _extract_menpo3d_data(tarball, staged)
+        _extract_menpo3d_data(tarball, staged)
         if not _complete(staged):
             missing = [f for f in MENPO3D_FILES if not (staged / f).is_file()]
-            raise InputError(f"the menpo3d source package lacks data files {', '.join(missing)}; set "
-                             f"{ENV_MENPO3D_DATA} to a folder with them", tarball)
+            raise InputError(f"the menpo3d source package lacks data files {', '.join(missing)}; "
+                             f"{_by_hand(final)}", tarball)
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():  # incomplete leftover from an interrupted run
             shutil.rmtree(final)
@@ -230,7 +218,7 @@ class Template:
     keypoints: np.ndarray  # (k, 3) positions, k = 68 or 85, iBUG order first
     keypoint_def: BarycentricKeypoints | None
     name: str
-    units_mm: float | None  # millimetres per mesh unit, when known
+    mm_per_unit: float | None  # millimetres per mesh unit, when known
 
 
 def keypoints_on_surface(mesh: Mesh, points: np.ndarray) -> BarycentricKeypoints:
@@ -298,3 +286,57 @@ def load_template(name_or_path: str | Path, realy_data: str | Path | None = None
     if pts.shape[0] < 68:
         raise InputError(f"a template needs at least 68 keypoints in iBUG order, got {pts.shape[0]}", keypoints)
     return Template(mesh, pts, kdef, path.stem, None)
+
+
+# ------------------------------------------------------------------ a template with its masks
+
+
+@dataclass
+class TemplateInputs:
+    """A template with its keypoint definition, keypoint positions and region masks: what the
+    synth, wrap and masks commands start from."""
+
+    template: Template
+    mesh: Mesh
+    keypoint_def: BarycentricKeypoints
+    keypoints: np.ndarray
+    masks: Any  # realy_build.template_masks.TemplateMasks
+    name: str
+    known_mm_per_unit: float | None  # the template's known mm per unit (None: estimate from the eye corners)
+
+    @property
+    def mm_per_unit(self) -> float:
+        """Known millimetres per unit, else the eye-corner estimate (:mod:`realy_build.core.face`)."""
+        return self.known_mm_per_unit or mm_per_unit_from_keypoints(self.keypoints)
+
+
+def load_template_inputs(template: str | Path, template_keypoints: str | Path | None = None,
+                         realy_data: str | Path | None = None, masks_dir: str | Path | None = None) -> TemplateInputs:
+    """Load a template (``hifi3d``, ``menpo3d`` or an OBJ path), its keypoints and masks for the CLI.
+
+    ``template_keypoints`` overrides the template's own keypoints: a REALY barycentric file, a list of
+    vertex indices, or 3D points (``.npy``/``.txt``/``.obj``, projected onto the surface). Masks are
+    read from ``masks_dir`` when given, otherwise generated from the template and its keypoints.
+    """
+    from .template_masks import generate_template_masks, load_template_masks
+
+    is_name = str(template).lower() in ("hifi3d", "menpo3d")
+    tpl = load_template(template, realy_data=realy_data,
+                        keypoints=None if is_name else template_keypoints)
+    mesh = tpl.mesh
+    kdef = tpl.keypoint_def
+    if template_keypoints is not None and is_name:
+        path = Path(template_keypoints)
+        try:
+            kdef = read_keypoint_definition(path, mesh.faces)
+        except InputError:
+            kdef = keypoints_on_surface(mesh, read_points(path))
+    elif kdef is None:
+        kdef = keypoints_on_surface(mesh, np.asarray(tpl.keypoints, dtype=np.float64))
+    kdef.check_topology(mesh.n_faces, path=template_keypoints)
+    keypoints = kdef.evaluate(mesh.vertices, mesh.faces)
+    if masks_dir is not None:
+        masks = load_template_masks(masks_dir, mesh.n_vertices, faces=mesh.faces)
+    else:
+        masks = generate_template_masks(mesh, keypoints)
+    return TemplateInputs(tpl, mesh, kdef, keypoints, masks, str(tpl.name), tpl.mm_per_unit)

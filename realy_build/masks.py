@@ -27,11 +27,14 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from . import provenance
 from .core.errors import InputError
-from .core.geometry import SurfaceQuery, connected_components
-from .core.mesh_io import Mesh, write_obj, write_points_obj, write_text_atomic
+from .core.fileio import staged_dir, write_text_atomic
+from .core.geometry import SurfaceQuery, largest_piece
+from .core.layout import KEYPOINT_DIR, REGION_DIR, REGIONS
+from .core.mesh import Mesh
+from .core.obj import write_obj, write_points_obj
 
-REGIONS = ("nose", "mouth", "forehead", "cheek")
 NOSE_TIP, NOSE_BRIDGE, NOSE_BOTTOM, OUTER_EYES = 30, 27, 33, (36, 45)  # iBUG-68
 DISK_FACTOR = 0.7
 BOX_MARGIN = 0.1  # step 2's bounding box: step 1's box grown by this fraction of its size
@@ -43,7 +46,8 @@ def _face_neighbours(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), faces.ravel())), shape=(m, n_vertices))
 
 
-def candidates_from_retopo(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, region_vertices: np.ndarray) -> np.ndarray:
+def candidates_from_retopo(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh,
+                           region_vertices: np.ndarray) -> np.ndarray:
     """Step 1: scan vertices of the closest scan triangles of the region's S_L vertices and of
     those triangles' one-ring neighbours (triangles sharing a vertex)."""
     hit = np.zeros(scan.n_faces, dtype=bool)
@@ -97,13 +101,7 @@ def largest_component(scan: Mesh, keep: np.ndarray) -> np.ndarray:
     faces_in = keep[scan.faces].all(axis=1)
     if not faces_in.any():
         return faces_in
-    sel = np.flatnonzero(faces_in)
-    _, labels = connected_components(scan.faces[sel], scan.n_vertices)
-    face_label = labels[scan.faces[sel, 0]]
-    best = np.bincount(face_label).argmax()
-    out = np.zeros(scan.n_faces, dtype=bool)
-    out[sel[face_label == best]] = True
-    return out
+    return largest_piece(scan.faces, scan.n_vertices, faces_in)
 
 
 def interior_vertices(retopo: Mesh, region_faces: np.ndarray) -> np.ndarray:
@@ -161,14 +159,7 @@ def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precis
     ``REALY_scan_region/<id>/<region>.obj`` and, beside them, ``<region>_vertices.txt`` and
     ``<region>_faces.txt`` (0-based indices into the scan). The region folder is written in a
     staging folder and renamed."""
-    import os
-    import shutil
-
-    final = Path(root) / "REALY_scan_region" / subject
-    stage = final.parent / f".{final.name}.part"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir(parents=True)
-    try:
+    with staged_dir(Path(root) / REGION_DIR / subject) as stage:
         for name in REGIONS:
             mesh, _ = scan.submesh(result.region_faces[name])
             write_obj(stage / f"{name}.obj", mesh, precision=precision)
@@ -176,11 +167,7 @@ def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precis
             write_text_atomic(stage / f"{name}_faces.txt",
                               "\n".join(map(str, np.flatnonzero(result.region_faces[name]))) + "\n")
         write_text_atomic(stage / "transfer.json", json.dumps({"subject": subject, "steps": result.steps,
-                                                               "index_base": 0}, indent=1) + "\n")
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(stage, final)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-    write_points_obj(Path(root) / "REALY_HIFI3D_keypoints" / f"{subject}.obj", result.keypoints)
+                                                               "index_base": 0, "made_by": provenance()},
+                                                              indent=1) + "\n")
+    write_points_obj(Path(root) / KEYPOINT_DIR / f"{subject}.obj", result.keypoints)
     return result.steps

@@ -64,8 +64,10 @@ SCHEMA: dict[str, tuple] = {
     "material.skin_color": (list, lambda v: len(v) == 3, "colour of untextured meshes (linear RGB)"),
     "output.crop_size": (int, lambda v: v >= 0, "side of the cropped set in pixels (0: none)"),
     "output.crop_margin": (_NUM, lambda v: 0 <= v < 1, "margin around the foreground in the crop"),
-    "output.mesh_unit_mm": (_NUM, lambda v: v > 0, "millimetres per mesh unit (stated in the outputs)"),
+    "output.mm_per_unit": (_NUM, lambda v: v > 0, "millimetres per mesh unit (stated in the outputs)"),
 }
+#: Keys renamed since: old name -> new name (files written before are still read).
+RENAMED_KEYS = {"output.mesh_unit_mm": "output.mm_per_unit"}
 _LIGHT_KEYS = {"type": str, "azimuth_deg": _NUM, "elevation_deg": _NUM, "distance": _NUM, "size": _NUM,
                "energy": _NUM}
 _LIGHT_TYPES = ("AREA", "POINT", "SUN")
@@ -145,6 +147,13 @@ def load_config(name_or_path: str | Path = "realy", overrides: list[str] | tuple
             if not isinstance(node, dict):
                 raise InputError(f"override key {key!r} is not a table path", path)
         node[leaf] = val
+    for old_key, new_key in RENAMED_KEYS.items():
+        *parents, leaf = old_key.split(".")
+        node = data
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf in node:
+            node[new_key.split(".")[-1]] = node.pop(leaf)  # only user files still use the old name
     flat = _flatten(data)
     for key, value in flat.items():
         if key not in SCHEMA:

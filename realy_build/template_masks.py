@@ -36,12 +36,22 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components as _cc
 
+from . import provenance
 from .core.errors import InputError
-from .core.geometry import PointQuery, boundary_vertices, connected_components, vertex_adjacency, vertex_normals
-from .core.mesh_io import Mesh, write_text_atomic
+from .core.face import LEFT_EYE, RIGHT_EYE, FaceFrame, face_frame
+from .core.fileio import write_text_atomic
+from .core.geometry import (
+    PointQuery,
+    boundary_vertices,
+    connected_components,
+    grow_rings,
+    largest_piece,
+    vertex_adjacency,
+    vertex_normals,
+)
+from .core.layout import CAVITIES, REGIONS
+from .core.mesh import Mesh
 
-REGION_NAMES = ("nose", "mouth", "forehead", "cheek")
-CAVITY_NAMES = ("eyeballs", "nostrils", "mouth_cavity")
 MASKS_FORMAT = "realy-suite template masks v1"
 
 #: Keypoints (indices into REALY's 85) that REALY's evaluation aligns each region with; their
@@ -55,8 +65,6 @@ REGION_KEYPOINTS: dict[str, tuple[int, ...]] = {
 #: Where polygons overlap, the first region in this order owns the vertices (before the overlap bands).
 _PRIORITY = ("nose", "mouth", "forehead", "cheek")
 
-_RIGHT_EYE = tuple(range(36, 42))  # image left in a frontal view (subject's right)
-_LEFT_EYE = tuple(range(42, 48))
 _INNER_LIPS = tuple(range(60, 68))
 
 
@@ -132,45 +140,6 @@ class TemplateMasks:
         return out
 
 
-# ------------------------------------------------------------------------------ canonical frame
-
-
-@dataclass(frozen=True)
-class FaceFrame:
-    """Canonical face frame: ``canonical = (p - origin) @ axes.T / scale``."""
-
-    origin: np.ndarray  # (3,) midpoint of the two eye centres
-    axes: np.ndarray  # (3, 3) rows x (eye line), y (up), z (towards the viewer)
-    scale: float  # outer eye-corner distance 36-45
-
-    def to_canonical(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, dtype=np.float64) - self.origin) @ self.axes.T / self.scale
-
-    def directions(self, vectors: np.ndarray) -> np.ndarray:
-        return np.asarray(vectors, dtype=np.float64) @ self.axes.T
-
-
-def face_frame(keypoints: np.ndarray) -> FaceFrame:
-    """The canonical frame of iBUG-68 keypoints (eye line horizontal, nose towards +z)."""
-    kp = np.asarray(keypoints, dtype=np.float64)
-    if kp.ndim != 2 or kp.shape[1] != 3 or kp.shape[0] < 68:
-        raise InputError(f"need at least 68 keypoints in iBUG order as (k, 3) points, got shape {kp.shape}")
-    eye_r, eye_l = kp[list(_RIGHT_EYE)].mean(0), kp[list(_LEFT_EYE)].mean(0)
-    x = eye_l - eye_r
-    x /= np.linalg.norm(x)
-    mid_eyes = 0.5 * (eye_r + eye_l)
-    up = mid_eyes - kp[48:68].mean(0)
-    y = up - x * (up @ x)
-    y /= np.linalg.norm(y)
-    z = np.cross(x, y)
-    if (kp[30] - mid_eyes) @ z < 0:  # nose tip must point at the viewer: keypoints are mirrored
-        raise InputError("keypoints are not in iBUG order (the nose points away from the eye-to-eye x up frame)")
-    scale = float(np.linalg.norm(kp[45] - kp[36]))
-    if scale <= 0:
-        raise InputError("outer eye corners 36 and 45 coincide")
-    return FaceFrame(mid_eyes, np.stack([x, y, z]), scale)
-
-
 # ------------------------------------------------------------------------------------ 2D shapes
 
 
@@ -228,7 +197,7 @@ def _polygons(kc: np.ndarray, p: MaskParams) -> dict[str, np.ndarray]:
     forehead = np.array([
         k2[17] - side, *brow_top, k2[26] + side,
         k2[45] + side - low, k2[46] - low, k2[47] - low, k2[42] - low,
-        k2[28] + up * 0.0,
+        k2[28],
         k2[39] - low, k2[40] - low, k2[41] - low, k2[36] - side - low])
 
     # cheek: the lower face inside the jaw line, up to just above the lower eyelids (the forehead owns
@@ -271,13 +240,6 @@ def _zbuffer_visible(vc: np.ndarray, faces: np.ndarray, normals_z: np.ndarray, p
     return vc[:, 2] >= front - (p.visible_depth_tol + 1.5 * cell * slope)
 
 
-def _grow(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
-    out = mask.copy()
-    for _ in range(rings):
-        out = out | (adjacency @ out.astype(np.float64) > 0)
-    return out
-
-
 def _components(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Faces fully inside ``vertex_mask`` and a component label per vertex (-1 outside)."""
     fmask = vertex_mask[faces].all(axis=1)
@@ -292,12 +254,11 @@ def _components(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> tuple[np.
 
 
 def _largest_piece(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
-    """Vertices of the largest face-connected piece of ``vertex_mask``."""
-    _, labels = _components(vertex_mask, faces, n)
-    if (labels < 0).all():
-        return np.zeros(n, dtype=bool)
-    counts = np.bincount(labels[labels >= 0])
-    return labels == int(np.argmax(counts))
+    """Vertices of the largest face-connected piece of ``vertex_mask`` (by vertex count)."""
+    keep = largest_piece(faces, n, vertex_mask[faces].all(axis=1), count="vertices")
+    out = np.zeros(n, dtype=bool)
+    out[faces[keep].ravel()] = True
+    return out
 
 
 def _fill_holes(region: np.ndarray, forbidden: np.ndarray, adjacency: sp.csr_matrix, on_border: np.ndarray,
@@ -335,7 +296,7 @@ def _connect_keypoints(region: np.ndarray, seeds: np.ndarray, vertices: np.ndarr
         while v >= 0 and not region[v] and not path[v]:
             path[v] = True
             v = int(pred[v])
-    grown = _grow(path, adjacency, rings) & allowed
+    grown = grow_rings(path, adjacency, rings) & allowed
     return _largest_piece(region | grown, faces, len(vertices))
 
 
@@ -359,7 +320,7 @@ def generate_template_masks(mesh: Mesh, keypoints: np.ndarray, params: MaskParam
     surface = front & visible
 
     nearest, _ = PointQuery(mesh.vertices).nearest(kp)
-    anchor_any = _grow(np.isin(np.arange(n), nearest), adjacency, p.anchor_rings)
+    anchor_any = grow_rings(np.isin(np.arange(n), nearest), adjacency, p.anchor_rings)
 
     cavities = _cavities(vc, kc, nz, visible, anchor_any, p)
     cavity_any = np.zeros(n, dtype=bool)
@@ -369,9 +330,9 @@ def generate_template_masks(mesh: Mesh, keypoints: np.ndarray, params: MaskParam
     polys = _polygons(kc, p)
     raw: dict[str, np.ndarray] = {}
     anchors: dict[str, np.ndarray] = {}
-    for name in REGION_NAMES:
+    for name in REGIONS:
         kps = [i for i in REGION_KEYPOINTS[name] if i < kp.shape[0]]
-        anchors[name] = _grow(np.isin(np.arange(n), nearest[kps]), adjacency, p.anchor_rings) & ~cavity_any
+        anchors[name] = grow_rings(np.isin(np.arange(n), nearest[kps]), adjacency, p.anchor_rings) & ~cavity_any
         region = (_inside(polys[name], vc) & surface) | anchors[name]
         region = _fill_holes(region, cavity_any, adjacency, on_border,
                              max(8, int(p.hole_fill_fraction * region.sum())))
@@ -390,7 +351,7 @@ def generate_template_masks(mesh: Mesh, keypoints: np.ndarray, params: MaskParam
     regions: dict[str, np.ndarray] = {}
     for i, name in enumerate(_PRIORITY):
         core = label == i
-        band = _grow(core, adjacency, 1) & covered
+        band = grow_rings(core, adjacency, 1) & covered
         if core.any() and p.overlap_grow > 0:
             dist = dijkstra(graph, directed=False, indices=np.flatnonzero(core), min_only=True,
                             limit=p.overlap_grow * frame.scale)
@@ -399,7 +360,7 @@ def generate_template_masks(mesh: Mesh, keypoints: np.ndarray, params: MaskParam
             if (name, other) in p.overlap_one_sided:
                 band &= label != j
         regions[name] = np.flatnonzero(_largest_piece(core | band, mesh.faces, n))
-    return TemplateMasks({name: regions[name] for name in REGION_NAMES}, cavities, faces=mesh.faces, n_vertices=n)
+    return TemplateMasks({name: regions[name] for name in REGIONS}, cavities, faces=mesh.faces, n_vertices=n)
 
 
 def _disjoint_cores(raw: dict[str, np.ndarray], anchors: dict[str, np.ndarray], vertices: np.ndarray,
@@ -486,7 +447,7 @@ def _cavities(vc, kc, nz, visible, keep_out, p: MaskParams) -> dict[str, np.ndar
     out = {}
     # eyeballs: inside each eye contour and not in front of the eyelids
     eyes = np.zeros(len(vc), dtype=bool)
-    for contour in (_RIGHT_EYE, _LEFT_EYE):
+    for contour in (RIGHT_EYE, LEFT_EYE):
         c = kc[list(contour)]
         z = vc[:, 2]
         slab = (z <= c[:, 2].max() + p.eye_front) & (z >= c[:, 2].min() - p.cavity_depth)
@@ -517,6 +478,45 @@ def _cavities(vc, kc, nz, visible, keep_out, p: MaskParams) -> dict[str, np.ndar
     return {name: np.flatnonzero(m) for name, m in out.items()}
 
 
+# --------------------------------------------------------------------------------- the face part
+
+
+#: The template's face part (what a face scan covers, and what the wrap fits): the four regions
+#: plus this margin, in millimetres.
+FACE_MARGIN_MM = 12.0
+
+
+def region_vertex_sets(masks) -> dict[str, np.ndarray]:
+    """The four regions' vertex indices, sorted and unique; an error names missing regions."""
+    missing = [r for r in REGIONS if r not in masks.regions]
+    if missing:
+        raise InputError(f"template masks lack region(s) {', '.join(missing)}")
+    return {r: np.unique(np.asarray(masks.regions[r], dtype=np.int64)) for r in REGIONS}
+
+
+def face_part(template: Mesh, masks, margin_units: float) -> np.ndarray:
+    """Template triangles the scan covers: the four regions plus a margin, minus cavities, one piece."""
+    from scipy.spatial import cKDTree
+
+    regions = region_vertex_sets(masks)
+    union = np.unique(np.concatenate(list(regions.values())))
+    d, _ = cKDTree(template.vertices[union]).query(template.vertices, k=1)
+    near = d <= margin_units
+    cavity = np.zeros(template.n_vertices, dtype=bool)
+    for idx in getattr(masks, "cavities", {}).values():
+        cavity[np.asarray(idx, dtype=np.int64)] = True
+    keep = near[template.faces].all(axis=1) & ~cavity[template.faces].any(axis=1)
+    tri = np.flatnonzero(keep)
+    return tri[largest_piece(template.faces[tri], template.n_vertices)]
+
+
+def face_part_mask(template: Mesh, masks, mm_per_unit: float, margin_mm: float = FACE_MARGIN_MM) -> np.ndarray:
+    """:func:`face_part` as a boolean mask over the template's faces, the margin in millimetres."""
+    out = np.zeros(template.n_faces, dtype=bool)
+    out[face_part(template, masks, margin_mm / mm_per_unit)] = True
+    return out
+
+
 # ------------------------------------------------------------------------------------- files
 
 
@@ -534,7 +534,7 @@ def save_template_masks(masks: TemplateMasks, directory: str | Path) -> Path:
     if n is None:
         all_idx = [a for s in (masks.regions, masks.cavities) for a in s.values() if len(a)]
         n = int(max(a.max() for a in all_idx)) + 1 if all_idx else 0
-    meta = {"format": MASKS_FORMAT, "index_base": 0, "n_vertices": int(n), **files}
+    meta = {"format": MASKS_FORMAT, "index_base": 0, "n_vertices": int(n), **files, "made_by": provenance()}
     write_text_atomic(directory / "masks.json", json.dumps(meta, indent=2) + "\n")
     return directory / "masks.json"
 
@@ -581,7 +581,7 @@ def load_template_masks(directory: str | Path, n_vertices: int | None = None,
     n = int(n_vertices if n_vertices is not None else file_n) if (n_vertices or file_n) is not None else None
     base = int(meta.get("index_base", 0))
     sets: dict[str, dict[str, np.ndarray]] = {}
-    for kind, names in (("regions", REGION_NAMES), ("cavities", CAVITY_NAMES)):
+    for kind, names in (("regions", REGIONS), ("cavities", CAVITIES)):
         listed = meta.get(kind)
         if not isinstance(listed, dict):
             raise InputError(f"'{kind}' missing or not an object", meta_path)
@@ -609,9 +609,9 @@ def plot_template_masks(mesh: Mesh, masks: TemplateMasks, png_path: str | Path,
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import PolyCollection
 
-    from .core.mesh_io import atomic_path
+    from .core.figure import draw_faces, face_normals, lambert
+    from .core.fileio import atomic_path
 
     n = mesh.n_vertices
     if keypoints is not None and np.asarray(keypoints).shape[0] >= 68:
@@ -630,23 +630,18 @@ def plot_template_masks(mesh: Mesh, masks: TemplateMasks, png_path: str | Path,
         color[idx] = 0.0
     overlap = count > 1
     color[overlap] = color[overlap] * 0.75  # overlaps read darker
-    fn = np.cross(vc[mesh.faces[:, 1]] - vc[mesh.faces[:, 0]], vc[mesh.faces[:, 2]] - vc[mesh.faces[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    fn = face_normals(vc, mesh.faces)
     fcol = color[mesh.faces].mean(1)
     light = np.array([0.3, 0.4, 1.0])
     views = [("frontal", (0, 1), 2, light), ("side (from the subject's left)", (2, 1), 0, np.array([1.0, 0.4, 0.3]))]
     fig, axes = plt.subplots(1, 2, figsize=(13, 7), gridspec_kw={"width_ratios": [1, 0.8]})
     kc = frame.to_canonical(keypoints) if keypoints is not None else None
     for ax, (title, (ix, iy), idepth, lv) in zip(axes, views):
-        facing = fn[:, idepth] > 0
-        order = np.flatnonzero(facing)[np.argsort(vc[mesh.faces[facing]][:, :, idepth].mean(1))]
-        shade = 0.35 + 0.65 * np.clip(fn[order] @ (lv / np.linalg.norm(lv)), 0, 1)[:, None]
-        polys = vc[mesh.faces[order]][:, :, [ix, iy]]
-        ax.add_collection(PolyCollection(polys, facecolors=np.clip(fcol[order] * shade, 0, 1), edgecolors="none",
-                                         antialiased=False))
+        shade = lambert(fn, lv, 0.35, 0.65)[:, None]
+        order = draw_faces(ax, vc, mesh.faces, np.clip(fcol * shade, 0, 1), ix, iy, idepth, antialiased=False)
         if kc is not None:
             ax.scatter(kc[:, ix], kc[:, iy], s=9, c="magenta", edgecolors="k", linewidths=0.3, zorder=5)
-        lim = vc[mesh.faces[facing]].reshape(-1, 3)
+        lim = vc[mesh.faces[order]].reshape(-1, 3)
         ax.set_xlim(max(lim[:, ix].min(), -1.2), min(lim[:, ix].max(), 1.2))
         ax.set_ylim(max(lim[:, iy].min(), -1.4), min(lim[:, iy].max(), 1.0))
         ax.set_aspect("equal")

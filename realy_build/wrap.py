@@ -39,7 +39,7 @@ spikes from noisy scan areas are removed by Laplacian editing. Here:
 from __future__ import annotations
 
 import json
-import sys
+import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,21 +47,24 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from . import provenance
 from .core.errors import InputError
-from .core.geometry import SurfaceQuery, boundary_vertices, vertex_adjacency, vertex_normals
-from .core.mesh_io import Mesh
+from .core.geometry import SurfaceQuery, boundary_vertices, grow_rings, vertex_adjacency, vertex_normals
+from .core.mesh import Mesh
 from .core.nicp import NicpStage, nicp
 from .core.sparse_solve import solve_spd
 
 # Stiffness from stiff to supple (Amberg et al.: alpha from large to small), for a mesh normalised to
 # unit bounding-box diagonal, after the thin-plate pre-warp has placed the template by the landmarks.
 # The landmark weight stays at 10 throughout: the distance term only pulls along the normal, so
-# between landmarks the template may slide along the scan. Every stage takes its 5 steps
-# (epsilon ~ 0): after the pre-warp each step changes X by less than Amberg's usual epsilon while the
-# fit still improves (with epsilon 1e-3 every stage stopped after one step, wrap error 0.15 mm).
-# Measured on tests/test_wrap.py's subjects (BENCHMARKS.md, "Wrapping").
+# between landmarks the template may slide along the scan. Every stage takes its 5 steps (epsilon ~ 0:
+# after the pre-warp a step changes X by less than Amberg's usual epsilon while the fit still
+# improves; BENCHMARKS.md, "Wrapping", has the measurements).
 WRAP_STAGES: tuple[NicpStage, ...] = tuple(
     NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=5) for a in (10.0, 5.0, 2.0, 1.0, 0.5))
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -148,10 +151,7 @@ def remove_spikes(vertices: np.ndarray, faces: np.ndarray, reference: np.ndarray
             float(dev.max(initial=0.0)), "moved": 0, "max_move": 0.0}
     if not spikes.any():
         return vertices.copy(), info
-    A = vertex_adjacency(faces, n)
-    free = spikes.copy()
-    for _ in range(rings):
-        free = free | (A @ free.astype(np.float64) > 0)
+    free = grow_rings(spikes, vertex_adjacency(faces, n), rings)
     fi, fx = np.flatnonzero(free), np.flatnonzero(~free)
     # minimise || L x - delta_ref ||^2 over the free vertices (the fixed ones known)
     Lf, Lx = L[:, fi], L[:, fx]
@@ -183,10 +183,9 @@ def _eroded(faces: np.ndarray, face_mask: np.ndarray, n_vertices: int, rings: in
     inside = np.zeros(n_vertices, dtype=bool)
     inside[faces[face_mask].ravel()] = True
     outside = ~inside
-    outside[faces[face_mask][boundary_vertices(faces[face_mask], n_vertices)[faces[face_mask]].any(axis=1)].ravel()] = True
-    A = vertex_adjacency(faces, n_vertices)
-    for _ in range(rings - 1):
-        outside = outside | (A @ outside.astype(np.float64) > 0)
+    on_border = boundary_vertices(faces[face_mask], n_vertices)[faces[face_mask]].any(axis=1)
+    outside[faces[face_mask][on_border].ravel()] = True
+    outside = grow_rings(outside, vertex_adjacency(faces, n_vertices), rings - 1)
     return face_mask & ~outside[faces].any(axis=1)
 
 
@@ -218,7 +217,7 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
          subject: str | None = None, landmarks_path=None, warn=None) -> WrapResult:
     """Deform ``template`` onto ``scan`` (both in the aligned frame); ``facial_faces`` (boolean
     over the template's faces) is the region fitted to the scan."""
-    warn = warn or (lambda msg: print(f"realy-build wrap: warning: subject {subject}: {msg}", file=sys.stderr))
+    warn = warn or (lambda msg: log.warning("subject %s: %s", subject, msg))
     t0 = time.perf_counter()
     if not np.isfinite(scan.vertices).all():
         raise InputError("non-finite scan vertices", scan.path, subject)
@@ -321,19 +320,18 @@ def thin_plate_warp(src: np.ndarray, dst: np.ndarray, points: list[np.ndarray], 
     """The 3D thin-plate spline taking ``src`` to ``dst`` (kernel |r|, the biharmonic kernel in 3D),
     applied to each array of ``points``. ``smoothing`` > 0 gives the approximating spline (Wahba's
     regularised form): |r| is conditionally negative definite, so the smoothing is subtracted from
-    the kernel's diagonal (added to that of the positive kernel -|r|)."""
-    from scipy.spatial.distance import cdist
+    the kernel's diagonal (added to that of the positive kernel -|r|).
 
-    m = src.shape[0]
-    K = cdist(src, src) - smoothing * np.eye(m)
-    P = np.c_[np.ones(m), src]
-    A = np.zeros((m + 4, m + 4))
-    A[:m, :m], A[:m, m:], A[m:, :m] = K, P, P.T
-    coef = np.linalg.lstsq(A, np.r_[dst, np.zeros((4, 3))], rcond=None)[0]
-    out = []
-    for pts in points:
-        out.append(cdist(pts, src) @ coef[:m] + np.c_[np.ones(len(pts)), pts] @ coef[m:])
-    return out
+    This is ``scipy.interpolate.RBFInterpolator(kernel="linear", degree=1, smoothing=smoothing)``:
+    scipy's "linear" kernel is -|r| and its smoothing is added to that kernel's diagonal, the same
+    sign and scale as above; degree 1 adds the affine part. It replaced a hand-written solve of
+    the same system: the pre-warped template agrees to 2e-12 mm (BENCHMARKS.md, "Thin-plate warp
+    by RBFInterpolator")."""
+    from scipy.interpolate import RBFInterpolator
+
+    spline = RBFInterpolator(np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64),
+                             kernel="linear", degree=1, smoothing=smoothing)
+    return [spline(np.asarray(pts, dtype=np.float64)) for pts in points]
 
 
 def _components(mesh: Mesh) -> int:
@@ -353,11 +351,13 @@ def _orientation_check(tv, tf, lmk_vertices, target: _ScanTarget, lm) -> bool:
 
 
 def write_wrap_outputs(result: WrapResult, out_dir: Path) -> None:
-    from .core.mesh_io import write_obj, write_text_atomic
+    from .core.fileio import write_text_atomic
+    from .core.obj import write_obj
 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_obj(out_dir / "retopo.obj", result.retopo, precision=8)
-    write_text_atomic(out_dir / "wrap_report.json", json.dumps(result.report, indent=1) + "\n")
+    write_text_atomic(out_dir / "wrap_report.json",
+                      json.dumps({**result.report, "made_by": provenance()}, indent=1) + "\n")
 
 
 def plot_wrap_heatmap(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, keypoints: np.ndarray, mm_per_unit: float,
@@ -368,10 +368,10 @@ def plot_wrap_heatmap(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, keypoi
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import PolyCollection
 
-    from .core.mesh_io import atomic_path
-    from .template_masks import face_frame
+    from .core.face import face_frame
+    from .core.figure import draw_faces
+    from .core.fileio import atomic_path
 
     frame = face_frame(keypoints)
     inner = _eroded(retopo.faces, facial_faces, retopo.n_vertices, 2)
@@ -379,17 +379,11 @@ def plot_wrap_heatmap(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, keypoi
     d = cp.distances * mm_per_unit
     measured = inner[cp.faces]
     vc = frame.to_canonical(scan.vertices)
-    tri = vc[scan.faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    front = fn[:, 2] > 0
-    order = np.argsort(tri[:, :, 2].mean(axis=1))  # painter's order: far faces first
-    order = order[front[order]]
-    fd = d[scan.faces[order]].mean(axis=1)
     cmap = plt.get_cmap("inferno")
-    colours = cmap(np.clip(fd / vmax_mm, 0, 1))
-    colours[~measured[scan.faces[order]].all(axis=1)] = (0.75, 0.75, 0.75, 1.0)
+    colours = cmap(np.clip(d[scan.faces].mean(axis=1) / vmax_mm, 0, 1))
+    colours[~measured[scan.faces].all(axis=1)] = (0.75, 0.75, 0.75, 1.0)
     fig, ax = plt.subplots(figsize=(6, 6.6), dpi=110)
-    ax.add_collection(PolyCollection(tri[order][:, :, :2], facecolors=colours, edgecolors="none"))
+    draw_faces(ax, vc, scan.faces, colours)
     kc = frame.to_canonical(keypoints)
     ax.plot(kc[:, 0], kc[:, 1], ".", color="#38e", ms=3)
     ax.set_xlim(vc[:, 0].min(), vc[:, 0].max())

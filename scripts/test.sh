@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Set up .venv if needed, then run the whole test suite (slow tests included).
+# Set up .venv if needed, check the house style (ruff, configured in pyproject.toml), then run the
+# whole test suite (slow tests included), showing the 15 slowest tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/python -m pytest "$@"
+.venv/bin/ruff check --quiet . || { echo "test.sh: ruff check failed (see above)" >&2; exit 1; }
+exec .venv/bin/python -m pytest --durations=15 "$@"

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import json
+import os
+import re
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +17,52 @@ import pytest
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
+
+# ---------------------------------------------------------------------------------------- caches
+# The tests never read or write the user's cache (~/.cache/realy-suite or their own $REALY_CACHE,
+# realy_build.data.ENV_CACHE): every run gets a fresh temporary one, removed at exit (the MediaPipe
+# calibration of a template is then made once per run, ~10 s). REALY_TEST_CACHE=DIR keeps one across
+# runs instead (DIR is used as it is, and kept).
+if os.environ.get("REALY_TEST_CACHE"):
+    TEST_CACHE = Path(os.environ["REALY_TEST_CACHE"]).expanduser().resolve()
+    TEST_CACHE.mkdir(parents=True, exist_ok=True)
+else:
+    TEST_CACHE = Path(tempfile.mkdtemp(prefix="realy-test-cache-"))
+    atexit.register(shutil.rmtree, TEST_CACHE, ignore_errors=True)
+os.environ["REALY_CACHE"] = str(TEST_CACHE)  # set, not setdefault: a user's REALY_CACHE is not used either
+
+# ------------------------------------------------------------------------- REALY_REQUIRE_DATA=1
+# Tests skip when the reference data of ../shared/anchors is missing; their skip reasons say so
+# ("reference data ... not found", "shared anchors ... not available", "menpo3d sample data
+# unavailable"). With REALY_REQUIRE_DATA=1 (CI: .ci/run) such a skip is a failure instead, so that
+# a CI machine without the data cannot pass by skipping. Other skips (no bpy, no blender binary)
+# stay skips. New tests skipping for missing data should use a reason that matches DATA_SKIP.
+REQUIRE_DATA = os.environ.get("REALY_REQUIRE_DATA", "0").strip() not in ("", "0")
+DATA_SKIP = re.compile(r"reference data|anchors|sample data|data unavailable|data not found", re.IGNORECASE)
+
+
+def _skip_reason(report) -> str:
+    lr = report.longrepr
+    if isinstance(lr, tuple) and len(lr) == 3:  # (path, line, "Skipped: reason")
+        return str(lr[2])
+    return str(lr)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if REQUIRE_DATA and report.skipped and not hasattr(report, "wasxfail"):
+        reason = _skip_reason(report)
+        if DATA_SKIP.search(reason):
+            report.outcome = "failed"
+            report.longrepr = f"REALY_REQUIRE_DATA=1: reference data missing, the test cannot skip ({reason})"
+
+
+def pytest_report_header(config):
+    return [f"realy: cache {TEST_CACHE}" + (" (REALY_TEST_CACHE)" if os.environ.get("REALY_TEST_CACHE") else
+                                             " (temporary)"),
+            f"realy: REALY_REQUIRE_DATA={'1: missing reference data fails' if REQUIRE_DATA else '0'}"]
 
 
 @pytest.fixture(scope="session")
@@ -96,11 +147,11 @@ class Run:
 
 
 def run_cli(argv: list[str], save: Path) -> Run:
-    """Run ``eval.cli.main`` in-process with ``--save save --quiet``, capturing stdout and stderr.
+    """Run ``realy_eval.cli.main`` in-process with ``--save save --quiet``, capturing stdout and stderr.
 
     Used by module-scoped fixtures, where pytest's function-scoped ``capsys`` is not available.
     """
-    from eval.cli import main
+    from realy_eval.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):

@@ -26,9 +26,9 @@ from realy_build import align as A
 from realy_build.core.camera import intrinsics, look_at
 from realy_build.core.errors import InputError
 from realy_build.core.geometry import SurfaceQuery
-from realy_build.core.mesh_io import Mesh, read_obj, write_obj
+from realy_build.core.mesh import Mesh
+from realy_build.core.obj import read_obj, write_obj
 from realy_build.core.transforms import Similarity, random_pose, random_rotation, rotation_angle_deg, umeyama
-
 
 
 def _have(module: str) -> bool:
@@ -54,7 +54,7 @@ def template(menpo_dir):
 
 @pytest.fixture(scope="module")
 def james(menpo_dir):
-    from realy_build.data import read_ljson
+    from realy_build.core.keypoints import read_ljson
 
     return read_obj(menpo_dir / "james.obj"), read_ljson(menpo_dir / "james.ljson")
 
@@ -65,37 +65,35 @@ def reference(james, template):
     return umeyama(james[1], template.keypoints[:68], with_scale=True)
 
 
-def _pose_study(menpo_dir, james, template, reference, tmp_path, n: int, settings: A.AlignSettings, seed: int):
-    """Align ``n`` randomly posed copies of james; returns per-run figures and the spread."""
-    _, gt = james
-    rng = np.random.default_rng(seed)
-    runs, failures, composites = [], [], []
-    for k in range(n):
-        T_app = random_pose(rng)
-        path = A.write_posed_copy(menpo_dir / "james.obj", T_app, tmp_path / f"pose{k:02d}" / "james.obj")
-        try:
-            res = A.align_scan(read_obj(path), path, template, settings, subject=f"james-{k:02d}")
-        except A.AlignmentError as exc:
-            failures.append(str(exc))
-            continue
-        C = res.transform.compose(T_app)  # james (original frame) -> template frame
-        composites.append(C)
-        d_ref = np.linalg.norm(C.apply(gt) - reference.apply(gt), axis=1) / reference.scale
-        runs.append({"run": k, "applied_scale": T_app.scale, "iterations": len(res.iterations),
-                     "renders": res.renders, "seconds": res.seconds,
-                     "median_to_reference_mm": float(np.median(d_ref)),
-                     "rotation_to_reference_deg": rotation_angle_deg(C.R @ reference.R.T)})
-    pts = np.stack([C.apply(gt) for C in composites])
-    spread = np.linalg.norm(pts - pts.mean(axis=0), axis=2) / reference.scale
-    rot_pairs = [rotation_angle_deg(a.R @ b.R.T) for i, a in enumerate(composites) for b in composites[i + 1:]]
-    summary = {"converged": len(composites), "of": n, "failures": failures,
-               "spread_median_mm": float(np.median(spread)), "spread_max_mm": float(spread.max()),
-               "max_rotation_between_runs_deg": float(max(rot_pairs)) if rot_pairs else 0.0,
-               "max_median_to_reference_mm": max(r["median_to_reference_mm"] for r in runs),
-               "max_rotation_to_reference_deg": max(r["rotation_to_reference_deg"] for r in runs),
-               "mean_seconds": float(np.mean([r["seconds"] for r in runs])),
-               "mean_iterations": float(np.mean([r["iterations"] for r in runs]))}
-    return summary, runs
+def _pose_study_module():
+    """benchmarks/align_pose_study.py: the pose studies (20 poses there, the first few here)."""
+    import importlib.util
+    import sys
+
+    name = "realy_align_pose_study"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / "align_pose_study.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+@pytest.fixture(scope="module")
+def mp_session():
+    """One MediaPipe detector and one Blender preview scene for this module's alignments."""
+    with A.AlignSession(A.AlignSettings()) as session:
+        yield session
+
+
+def _pose_study(menpo_dir, james, template, reference, tmp_path, n: int, settings: A.AlignSettings, seed: int,
+                session: A.AlignSession | None = None):
+    """Align ``n`` randomly posed copies of james (those of the benchmark's study with this seed, in
+    one shared session); returns the summary (spread, agreement with the reference) and per-run figures."""
+    ps = _pose_study_module()
+    inputs = ps.Inputs(menpo_dir, template, james[1], reference)
+    return ps.pose_study(inputs, tmp_path, n, settings, seed, session=session)
 
 
 # ------------------------------------------------------------------------------ no rendering
@@ -242,7 +240,7 @@ def test_a_missing_detector_says_what_to_install(monkeypatch):
 
 def _frontal_james(james, template, reference, size=512, shaded=False):
     """James rendered by the alignment's frontal camera under the reference fit."""
-    from realy_build.render import PreviewScene
+    from realy_build.rendering.scene import PreviewScene
 
     mesh, gt = james
     settings = A.AlignSettings(resolution=size)
@@ -295,6 +293,14 @@ def test_mediapipe_calibration_puts_its_points_where_the_template_keypoints_are(
     assert len(cached) == 1
     again, source2 = A.calibrate(template, det, A.AlignSettings(), cache_dir=tmp_path)
     assert source2.startswith("calibration ") and np.array_equal(again.triangles, kdef.triangles)
+    # the same file is what the later tests would make in the run's cache (tests/conftest.py): given
+    # to them, which saves them the calibration's renders (~8 s)
+    from realy_build.data import cache_root
+
+    shared = cache_root(None) / "calibration" / cached[0].name
+    if not shared.exists():
+        shared.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(cached[0], shared)
 
 
 # -------------------------------------------------------------------------------- accuracy
@@ -302,53 +308,102 @@ def test_mediapipe_calibration_puts_its_points_where_the_template_keypoints_are(
 def _check_pose_study(label: str, summary: dict, min_converged: int) -> None:
     """Print the figures, then the issue's limits: pose invariance (median spread <= 1.5 mm, max
     <= 3 mm, rotations within 1 degree of each other), agreement with the plain landmark fit
-    (<= 5 mm, <= 5 degrees), and how many runs converged (failures say why)."""
-    print(f"{label}: " + json.dumps({k: v for k, v in summary.items() if k != "failures"}))
-    for f in summary["failures"]:
-        print("  failure:", f)
-    assert summary["converged"] >= min_converged
-    assert summary["spread_median_mm"] <= 1.5 and summary["spread_max_mm"] <= 3.0
-    assert summary["max_rotation_between_runs_deg"] <= 1.0
-    assert summary["max_median_to_reference_mm"] <= 5.0 and summary["max_rotation_to_reference_deg"] <= 5.0
+    (<= 5 mm, <= 5 degrees), and how many runs converged (failures say why): the limits of
+    benchmarks/align_pose_study.py (``limit_failures``), which runs the full studies."""
+    ps = _pose_study_module()
+    ps.report(label, summary)
+    bad = ps.limit_failures(summary, min_converged)
+    assert not bad, f"{label}: {'; '.join(bad)}"
+
+
+# The studies of benchmarks/align_pose_study.py (20, 20 and 5 poses; BENCHMARKS.md) on their first
+# first 3 poses (~10 s each), with the same limits (the share of runs that must converge: 19 of 20 -> all
+# of 3). The studies' other poses are in the benchmark only (the suite must run in <= 10 min, issue 12).
+POSES_IN_TESTS = {"textured": 3, "shaded": 3, "dlib": 3}
+
+
+def _run_study(name, menpo_dir, james, template, reference, tmp_path, session=None):
+    st = _pose_study_module().STUDIES[name]
+    n = POSES_IN_TESTS[name]
+    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, n, st.align_settings(), st.seed,
+                             session)
+    _check_pose_study(f"{st.label}, {n} of the benchmark's {st.poses} random poses", summary, st.min_converged(n))
 
 
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_james_from_20_random_poses_textured(menpo_dir, james, template, reference, tmp_path):
-    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(), seed=20)
-    _check_pose_study("james, textured, mediapipe, 20 random poses", summary, 19)
+def test_james_from_random_poses_textured(menpo_dir, james, template, reference, tmp_path, mp_session):
+    _run_study("textured", menpo_dir, james, template, reference, tmp_path, mp_session)
 
 
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_james_from_20_random_poses_shaded(menpo_dir, james, template, reference, tmp_path):
+def test_james_from_random_poses_shaded(menpo_dir, james, template, reference, tmp_path, mp_session):
     """The texture removed: the detector sees the shaded geometry only (reported, same limits)."""
-    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 20, A.AlignSettings(shaded=True),
-                             seed=21)
-    _check_pose_study("james, shaded, mediapipe, 20 random poses", summary, 19)
+    _run_study("shaded", menpo_dir, james, template, reference, tmp_path, mp_session)
 
 
 @needs_bpy
 @needs_dlib
 @pytest.mark.slow
 def test_james_from_random_poses_with_dlib(menpo_dir, james, template, reference, tmp_path):
-    summary, _ = _pose_study(menpo_dir, james, template, reference, tmp_path, 5,
-                             A.AlignSettings(detector="dlib"), seed=22)
-    _check_pose_study("james, textured, dlib, 5 random poses", summary, 5)
+    _run_study("dlib", menpo_dir, james, template, reference, tmp_path)  # (its own session: another detector)
 
 
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_init_landmarks_start_reaches_the_same_alignment(menpo_dir, james, template, reference, tmp_path):
+def test_a_shared_session_gives_the_transforms_of_fresh_scenes(menpo_dir, james, template, tmp_path):
+    """Two posed copies of james aligned in one AlignSession (one detector; the second scan swapped
+    into the first one's Blender scene, its texture removed: shaded, started from landmarks) give
+    the transforms, iterations and renders of a fresh scene and detector per scan. Measured: the
+    same transforms bit for bit (differences 0.0); the tolerances below are 1e-9 (relative)."""
+    from realy_build.rendering.scene import PreviewScene
+
+    _, gt = james
+    rng = np.random.default_rng(32)
+    T_a, T_b = random_pose(rng), random_pose(rng)
+    a = A.write_posed_copy(menpo_dir / "james.obj", T_a, tmp_path / "a" / "james.obj")
+    b = A.write_posed_copy(menpo_dir / "james.obj", T_b, tmp_path / "b" / "james.obj")
+    textured, shaded = A.AlignSettings(), A.AlignSettings(shaded=True)
+    jobs = [(a, textured, None), (b, shaded, T_b.apply(gt))]
+    with A.AlignSession(textured) as session:
+        A.template_targets(template, session.detector, textured)  # the calibration, once (cached) for all runs
+        fresh = [A.align_scan(read_obj(p), p, template, s, init, subject=p.parent.name) for p, s, init in jobs]
+        shared = [session.align(read_obj(p), p, template, init, subject=p.parent.name, settings=s)
+                  for p, s, init in jobs]
+        assert (session.scenes_built, session.meshes_swapped) == (1, 1)
+        with pytest.raises(ValueError, match="session's detector is mediapipe"):
+            session.align(read_obj(a), a, template, settings=A.AlignSettings(detector="dlib"))
+        # anything that resets Blender (here another scene) is noticed: the next scan gets a new scene
+        PreviewScene(read_obj(a), a, A._render_cfg(textured, 64)).close()
+        session.scene_for(read_obj(b), b, shaded, "b")
+        assert (session.scenes_built, session.meshes_swapped) == (2, 1)
+    for f, s, (p, _, _) in zip(fresh, shared, jobs):
+        F, S = f.transform, s.transform
+        diffs = (abs(S.scale / F.scale - 1), float(np.abs(S.R - F.R).max()),
+                 float(np.abs(S.t - F.t).max() / np.abs(F.t).max()))
+        print(f"shared vs fresh scene, {p.parent.name}: scale {diffs[0]:.2e}, R {diffs[1]:.2e}, t {diffs[2]:.2e} "
+              f"(relative); {len(s.iterations)} iterations, {s.renders} renders, {s.seconds:.1f} s vs "
+              f"{f.seconds:.1f} s")
+        assert len(s.iterations) == len(f.iterations) and s.renders == f.renders and s.start == f.start
+        assert max(diffs) <= 1e-9
+        np.testing.assert_allclose(s.detection.points, f.detection.points, rtol=0, atol=1e-6)
+
+
+@needs_bpy
+@needs_mediapipe
+@pytest.mark.slow
+def test_init_landmarks_start_reaches_the_same_alignment(menpo_dir, james, template, reference, tmp_path, mp_session):
     """Starting from the scan's own (here: ground-truth) landmarks instead of the automatic start."""
     _, gt = james
     T_app = random_pose(np.random.default_rng(30))
     path = A.write_posed_copy(menpo_dir / "james.obj", T_app, tmp_path / "posed" / "james.obj")
-    auto = A.align_scan(read_obj(path), path, template, A.AlignSettings())
-    given = A.align_scan(read_obj(path), path, template, A.AlignSettings(), init_landmarks=T_app.apply(gt))
+    auto = A.align_scan(read_obj(path), path, template, A.AlignSettings(), session=mp_session)
+    given = A.align_scan(read_obj(path), path, template, A.AlignSettings(), init_landmarks=T_app.apply(gt),
+                         session=mp_session)
     assert given.start["kind"] == "landmarks" and auto.start["kind"] == "automatic"
     assert given.renders < auto.renders  # no candidate views
     a, b = auto.transform.compose(T_app), given.transform.compose(T_app)
@@ -361,19 +416,19 @@ def test_init_landmarks_start_reaches_the_same_alignment(menpo_dir, james, templ
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_synthetic_subjects_recover_their_known_transform(tmp_path):
+def test_synthetic_subjects_recover_their_known_transform(tmp_path, mp_session):
     """Subjects of the foundation generator (menpo3d template, face-only scans without texture,
     hence shaded): scan_raw.obj = raw(scan.obj) with raw known; the recovered transform composed
     with raw should be the identity up to the subject's shape difference from the template."""
-    from realy_build.data import Template
-    from realy_build.synth import SynthOptions, generate_benchmark, load_synth_inputs
-    from realy_build.cli import DEMO_MM_PER_UNIT
+    from realy_build.data import Template, load_template_inputs
+    from realy_build.demo import DEMO_MM_PER_UNIT
+    from realy_build.synth import SynthOptions, generate_benchmark
 
     try:
-        inputs = load_synth_inputs("menpo3d", None, None, None)
+        inputs = load_template_inputs("menpo3d", None, None, None)
     except Exception as exc:  # pragma: no cover - offline
         pytest.skip(f"menpo3d data unavailable ({exc})")
-    k = inputs.units_mm / DEMO_MM_PER_UNIT
+    k = inputs.known_mm_per_unit / DEMO_MM_PER_UNIT
     mesh = inputs.mesh.copy(inputs.mesh.vertices * k)
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         truths = generate_benchmark(mesh, inputs.keypoint_def, inputs.masks, tmp_path / "bench", 3, 7,
@@ -385,16 +440,18 @@ def test_synthetic_subjects_recover_their_known_transform(tmp_path):
         gt_dir = tmp_path / "bench" / "ground_truth" / t.subject_id
         info = json.loads((gt_dir / "transform.json").read_text())
         raw = Similarity(info["s"], np.array(info["R"]), np.array(info["t"]))
-        ms = info["metrical_scale"]
+        ms = info["mm_per_unit"]
         res = A.align_scan(read_obj(gt_dir / "scan_raw.obj"), gt_dir / "scan_raw.obj", tpl,
-                           A.AlignSettings(shaded=True, scan_unit_mm=ms / raw.scale), subject=t.subject_id)
+                           A.AlignSettings(shaded=True, scan_mm_per_unit=ms / raw.scale), subject=t.subject_id,
+                           session=mp_session)
         C = res.transform.compose(raw)  # aligned (truth) -> template frame: should be ~identity
         kp = inputs.keypoint_def.evaluate(read_obj(gt_dir / "retopo.obj").vertices, mesh.faces)
         d = np.linalg.norm(C.apply(kp) - kp, axis=1) * ms
         rows.append((t.subject_id, float(np.median(d)), rotation_angle_deg(C.R), abs(C.scale - 1),
-                     abs(res.metrical_scale / ms - 1)))
-        print(f"synthetic {t.subject_id}: keypoints moved median {np.median(d):.2f} mm, rotation {rows[-1][2]:.2f} deg, "
-              f"scale off {rows[-1][3]:.4f}, metrical scale off {rows[-1][4]:.4f}, {len(res.iterations)} iterations")
+                     abs(res.mm_per_unit / ms - 1)))
+        print(f"synthetic {t.subject_id}: keypoints moved median {np.median(d):.2f} mm, "
+              f"rotation {rows[-1][2]:.2f} deg, scale off {rows[-1][3]:.4f}, metrical scale off {rows[-1][4]:.4f}, "
+              f"{len(res.iterations)} iterations")
     for _, dmed, rot, ds, dms in rows:
         assert dmed <= 5.0 and rot <= 5.0 and ds <= 0.05 and dms <= 0.05
 
@@ -427,7 +484,7 @@ def test_cli_writes_the_contract_and_leaves_the_input_alone(menpo_dir, tmp_path)
     aligned = read_obj(sub / "aligned.obj")
     np.testing.assert_allclose(aligned.vertices, T.apply(src.vertices), atol=1e-5 * np.abs(aligned.vertices).max())
     assert aligned.face_uv is not None and (sub / aligned.mtllib).is_file() and (sub / "james.jpg").is_file()
-    assert doc["metrical_scale"] == pytest.approx(1.0 / doc["scale"])
+    assert doc["mm_per_unit"] == pytest.approx(1.0 / doc["scale"])
     assert len(doc["landmarks_2d"]) == len(doc["landmarks_3d_scan"]) == 478
     assert doc["converged"] and len(doc["iterations"]) >= 2
     assert all("median_residual_mm" in it for it in doc["iterations"])
@@ -443,7 +500,7 @@ def test_cli_writes_the_contract_and_leaves_the_input_alone(menpo_dir, tmp_path)
 @needs_bpy
 @needs_mediapipe
 @pytest.mark.slow
-def test_no_face_from_any_orientation_fails_clearly(tmp_path, template):
+def test_no_face_from_any_orientation_fails_clearly(tmp_path, template, mp_session):
     """A box: no candidate view shows a face, all 72 are tried. An egg: MediaPipe's detector scores
     a candidate view 0.66 (faces: 0.77+), so the loop starts, but its frontal render is refused."""
     import trimesh
@@ -456,7 +513,7 @@ def test_no_face_from_any_orientation_fails_clearly(tmp_path, template):
         write_obj(tmp_path / f"{name}.obj", Mesh(v, np.asarray(tm.faces, np.int64)))
         with pytest.raises(A.AlignmentError) as err:
             A.align_scan(read_obj(tmp_path / f"{name}.obj"), tmp_path / f"{name}.obj", template,
-                         A.AlignSettings(shaded=True), subject=name)
+                         A.AlignSettings(shaded=True), subject=name, session=mp_session)
         lines[name] = err.value.line()
         print(f"no face ({name}):", lines[name])
     assert "no face found by mediapipe from any of 72 candidate orientations" in lines["box"] and "box" in lines["box"]

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.protocol import REGIONS
+from realy_eval.protocol import REGIONS
 
 GOOD = "30"  # the good subject: a copy of synthetic subject 3 (its ground truth copied to id 30)
 N_SCALES = 40  # metrical_scale.txt of the broken benchmark: ids 1..40 have a scale, 50 has none
@@ -97,7 +97,7 @@ def _face_lines(lines):
 
 def _keypoints_of(synth_bench, obj: Path) -> np.ndarray:
     from realy_build.core.keypoints import read_barycentric
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
 
     faces = read_obj(synth_bench.realy_data / "HIFI3D.obj").faces
     return read_barycentric(synth_bench.realy_data / "HIFI3D.txt").evaluate(read_obj(obj).vertices, faces)
@@ -288,7 +288,7 @@ def _one_line_error(capsys) -> str:
 
 
 def _run(argv):
-    from eval.cli import main
+    from realy_eval.cli import main
 
     return main([*argv, "--quiet"])
 
@@ -373,7 +373,7 @@ def test_missing_scale_file(synth_bench, tmp_path, capsys):
                                   ["--prediction", "p", "--save", "out", "--protocol", "nope"]],
                          ids=["no --prediction", "workers 0", "unknown protocol"])
 def test_unusable_arguments_exit_2(argv, capsys):
-    from eval.cli import main
+    from realy_eval.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(argv)

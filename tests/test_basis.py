@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval import basis as B
 from realy_build.core.errors import InputError
-from realy_build.core.mesh_io import Mesh, read_obj, write_obj
+from realy_build.core.mesh import Mesh
+from realy_build.core.obj import read_obj, write_obj
 from realy_build.core.transforms import Similarity, random_rotation
+from realy_eval import basis as B
 
 
 def grid_mesh(nx: int = 15, ny: int = 12) -> Mesh:
@@ -143,7 +144,7 @@ def test_measures_behave():
 # ------------------------------------------------------------------------------------- CLI
 
 def _run(args):
-    from eval.cli import main
+    from realy_build.cli import realy_eval as main  # the realy-eval command (with the render stage's renderer)
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -162,7 +163,8 @@ def test_cli_writes_npz_mat_meshes_and_plots(tmp_path):
     write_obj(tmp_path / "template.obj", base)
     (tmp_path / "kp.txt").write_text("\n".join(str(i) for i in (0, 7, 90, 179)))
     code, out, err = _run(["--meshes", str(tmp_path / "meshes"), "--out", str(tmp_path / "model.npz"),
-                           "--template", str(tmp_path / "template.obj"), "--template-keypoints", str(tmp_path / "kp.txt"),
+                           "--template", str(tmp_path / "template.obj"),
+                           "--template-keypoints", str(tmp_path / "kp.txt"),
                            "--quiet", "--samples", "20"])
     assert code == 0, err
     assert "16 meshes x 180 vertices" in out

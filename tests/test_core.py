@@ -11,8 +11,10 @@ import scipy.sparse as sp
 from realy_build.core.errors import InputError
 from realy_build.core.geometry import SurfaceQuery, barycentric_weights, incidence_matrix, nearest_vertex
 from realy_build.core.keypoints import BarycentricKeypoints, read_barycentric, read_points
-from realy_build.core.mesh_io import Mesh, read_obj, read_ply_vertices, write_obj, write_ply
+from realy_build.core.mesh import Mesh
 from realy_build.core.nicp import NicpStage, PointTarget, SurfaceTarget, nicp
+from realy_build.core.obj import read_obj, write_obj
+from realy_build.core.ply import read_ply_vertices, write_ply
 from realy_build.core.sparse_solve import ReusingSolver, solve_spd
 from realy_build.core.transforms import Similarity, random_rotation, realy_similarity, umeyama
 
@@ -303,5 +305,6 @@ def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
     np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-8)
     # the first stage alone moved the landmarks most of the way
     one = nicp(v, f, tgt, stages[:1], landmark_indices=lmk, landmark_targets=targets)
-    assert np.linalg.norm(one.vertices[lmk] - targets, axis=1).mean() < 0.5 * np.linalg.norm(v[lmk] - targets, axis=1).mean()
+    assert (np.linalg.norm(one.vertices[lmk] - targets, axis=1).mean()
+            < 0.5 * np.linalg.norm(v[lmk] - targets, axis=1).mean())
     assert (fast.n_factorizations == 1) != with_island  # the shortcut needs no 4n x 4n factor

@@ -12,8 +12,11 @@ import pytest
 
 from realy_build import data
 from realy_build.core.errors import InputError
-from realy_build.core.mesh_io import Mesh, read_obj, write_ply
-from realy_build.data import (MENPO3D_FILES, load_template, menpo3d_data_dir, read_ljson, read_ply)
+from realy_build.core.keypoints import read_ljson
+from realy_build.core.mesh import Mesh
+from realy_build.core.obj import read_obj
+from realy_build.core.ply import read_ply, write_ply
+from realy_build.data import MENPO3D_FILES, load_template, menpo3d_data_dir
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 
@@ -181,6 +184,7 @@ def test_menpo3d_fetch_extracts_tarball(tmp_path, monkeypatch):
         dest.mkdir(parents=True, exist_ok=True)
         tarball = dest / "menpo3d-0.8.6.tar.gz"
         fake_pip_download.files = _synthetic_sdist(tarball)
+        monkeypatch.setattr(data, "MENPO3D_SHA256", _sha256(tarball))  # the pin, for this fake package
         return tarball
 
     monkeypatch.setattr(data, "_pip_download", fake_pip_download)
@@ -195,11 +199,105 @@ def test_menpo3d_fetch_extracts_tarball(tmp_path, monkeypatch):
     assert menpo3d_data_dir(cache) == out and len(calls) == 1  # cached: no second download
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _assert_fetch_error_says_what_to_do(exc: InputError, cache: Path) -> None:
+    msg = str(exc)
+    final = cache / "menpo3d-0.8.6" / "data"
+    assert "\n" not in msg
+    assert f"not cached at {final}" in msg and "menpo3d-0.8.6.tar.gz failed" in msg  # what failed, where
+    assert f"into {final}" in msg and "REALY_MENPO3D_DATA" in msg and data.MENPO3D_SHA256 in msg  # by hand
+    assert not final.exists() and not list(cache.glob(".menpo3d-*"))  # nothing half-written
+
+
 def test_menpo3d_fetch_failure_says_what_to_do(tmp_path, monkeypatch):
     monkeypatch.delenv("REALY_MENPO3D_DATA", raising=False)
     monkeypatch.setattr(data.sys, "executable", str(tmp_path / "no-python"))
-    with pytest.raises(InputError, match="REALY_MENPO3D_DATA"):
+    with pytest.raises(InputError, match="could not run") as err:
         menpo3d_data_dir(tmp_path / "cache")
+    _assert_fetch_error_says_what_to_do(err.value, tmp_path / "cache")
+
+
+def test_menpo3d_fetch_offline_says_what_to_do(tmp_path, monkeypatch):
+    """The real ``pip download``, with pip pointed at an index nobody serves (offline, not cached)."""
+    import os
+
+    monkeypatch.delenv("REALY_MENPO3D_DATA", raising=False)
+    for name in [k for k in os.environ if k.startswith("PIP_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("PIP_CONFIG_FILE", os.devnull)  # no pip.conf: no local indexes or find-links
+    monkeypatch.setenv("PIP_INDEX_URL", "http://127.0.0.1:9/simple")  # discard port: connection refused
+    monkeypatch.setenv("PIP_RETRIES", "0")
+    monkeypatch.setenv("PIP_NO_CACHE_DIR", "1")
+    with pytest.raises(InputError, match=r"pip download menpo3d==0\.8\.6 failed") as err:
+        menpo3d_data_dir(tmp_path / "cache")
+    _assert_fetch_error_says_what_to_do(err.value, tmp_path / "cache")
+
+
+def test_menpo3d_extract_refuses_a_tampered_tarball(tmp_path):
+    good = tmp_path / "menpo3d-0.8.6.tar.gz"
+    files = _synthetic_sdist(good)
+    pinned = _sha256(good)
+    data._extract_menpo3d_data(good, tmp_path / "ok", sha256=pinned)  # the pinned file extracts
+    assert (tmp_path / "ok" / "template.ply").read_bytes() == files["template.ply"]
+    tampered = tmp_path / "tampered" / "menpo3d-0.8.6.tar.gz"
+    tampered.parent.mkdir()
+    raw = bytearray(good.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    tampered.write_bytes(bytes(raw))
+    got = _sha256(tampered)
+    with pytest.raises(InputError) as err:
+        data._extract_menpo3d_data(tampered, tmp_path / "bad", sha256=pinned)
+    msg = str(err.value)
+    assert str(tampered) in msg and f"expected {pinned}" in msg and f"got {got}" in msg
+    assert not (tmp_path / "bad").exists()  # refused before extracting anything
+    # by default the pin is the real package's hash: a package with other content is refused too
+    with pytest.raises(InputError, match=f"expected {data.MENPO3D_SHA256}, got {pinned}"):
+        data._extract_menpo3d_data(good, tmp_path / "bad")
+
+
+@pytest.mark.slow
+def test_menpo3d_real_fetch_into_a_temp_cache(tmp_path, monkeypatch):
+    """Downloads the pinned sdist with pip (skipped when pip cannot reach an index)."""
+    monkeypatch.delenv("REALY_MENPO3D_DATA", raising=False)
+    cache = tmp_path / "cache"
+    try:
+        out = menpo3d_data_dir(cache)
+    except InputError as exc:
+        if "pip download menpo3d==0.8.6 failed (exit code" in str(exc):
+            pytest.skip(f"no network for pip: {exc.problem[:300]}")
+        raise
+    assert out == cache / "menpo3d-0.8.6" / "data" and not list(cache.glob(".menpo3d-*"))
+    assert set(MENPO3D_FILES) <= {p.name for p in out.iterdir()}
+    mesh = read_ply(out / "template.ply")
+    assert mesh.n_vertices == 53_349 and read_ljson(out / "template.ljson").shape == (68, 3)
+    anchors = ANCHORS / "menpo3d_data"
+    for name in MENPO3D_FILES:  # the same bytes as the shared reference copy
+        if (anchors / name).is_file():
+            assert (out / name).read_bytes() == (anchors / name).read_bytes(), name
+
+
+@pytest.mark.slow
+def test_menpo3d_real_fetch_refuses_another_hash(tmp_path, monkeypatch):
+    """pip's hash-checking mode refuses the real sdist under a wrong pin, before building it."""
+    monkeypatch.delenv("REALY_MENPO3D_DATA", raising=False)
+    wrong = "0" * 64
+    monkeypatch.setattr(data, "MENPO3D_SHA256", wrong)
+    try:
+        menpo3d_data_dir(tmp_path / "cache")
+    except InputError as exc:
+        if "pip download menpo3d==0.8.6 failed (exit code" in str(exc):
+            pytest.skip(f"no network for pip: {exc.problem[:300]}")
+        msg = str(exc)
+        assert msg.startswith("menpo3d-0.8.6.tar.gz: sha256 mismatch") and f"expected {wrong}" in msg, msg
+        assert "got 96ad2c8b55b74e026cdc190cf6b1564ad7c8e6c53976cf897d6a1bf4940f084a" in msg, msg
+    else:
+        pytest.fail("a wrong pin was accepted")
+    assert not (tmp_path / "cache" / "menpo3d-0.8.6").exists()
 
 
 # ------------------------------------------------------------------------------- load_template
@@ -208,18 +306,18 @@ def test_load_menpo3d_template(menpo_dir, monkeypatch):
     monkeypatch.setenv("REALY_MENPO3D_DATA", str(menpo_dir))
     t = load_template("menpo3d")
     assert t.name == "menpo3d" and t.mesh.n_vertices == 53_349 and t.keypoints.shape == (68, 3)
-    eye_mm = np.linalg.norm(t.keypoints[45] - t.keypoints[36]) * t.units_mm
+    eye_mm = np.linalg.norm(t.keypoints[45] - t.keypoints[36]) * t.mm_per_unit
     assert 80 < eye_mm < 100  # outer eye corners of an adult face, in mm
     assert len(t.keypoint_def) == 68
     on_surface = t.keypoint_def.evaluate(t.mesh.vertices, t.mesh.faces)
-    dist_mm = np.linalg.norm(on_surface - t.keypoints, axis=1) * t.units_mm
+    dist_mm = np.linalg.norm(on_surface - t.keypoints, axis=1) * t.mm_per_unit
     assert np.median(dist_mm) < 2.0 and dist_mm.max() < 10.0  # landmarks lie on/near the surface
 
 
 def test_load_hifi3d_template(realy_dir):
     t = load_template("hifi3d", realy_data=realy_dir)
     assert t.mesh.n_vertices == 20_481 and t.mesh.n_faces == 40_832
-    assert t.keypoints.shape == (85, 3) and t.units_mm is None
+    assert t.keypoints.shape == (85, 3) and t.mm_per_unit is None
     _check_ibug_layout(t.keypoints)
     with pytest.raises(InputError, match="realy_data"):
         load_template("hifi3d")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.protocol import REGIONS
+from realy_eval.protocol import REGIONS
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 
@@ -68,7 +68,7 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     align = json.loads((out / "align" / "james" / "alignment.json").read_text())
     assert align["converged"] and (out / "align" / "james" / "frontal.png").is_file()
     assert align["iterations"][-1]["median_residual_mm"] < 5.0
-    assert abs(align["metrical_scale"] * 933.0 - 1) < 0.05  # 933 template units per james mm (tests/test_align.py)
+    assert abs(align["mm_per_unit"] * 933.0 - 1) < 0.05  # 933 template units per james mm (tests/test_align.py)
     report = json.loads((out / "wrap" / "james" / "wrap_report.json").read_text())
     assert "realy-build align" in report["alignment"]["from"]
     print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")

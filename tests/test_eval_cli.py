@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.protocol import REGIONS
+from realy_eval.protocol import REGIONS
 
 #: agreement expected between two runs on the same input (see the module docstring)
 RUN_RTOL = 1e-9  # the evaluation is deterministic: no decision depends on timings
@@ -192,7 +192,8 @@ def test_plots_are_valid_png(baseline):
 
 
 def test_error_maps(baseline):
-    from realy_build.core.mesh_io import read_obj, read_ply_vertices
+    from realy_build.core.obj import read_obj
+    from realy_build.core.ply import read_ply_vertices
 
     bench_regions = Path(baseline.results["ground_truth"]["regions"])
     for sid, rec in baseline.subjects.items():
@@ -291,7 +292,7 @@ def test_default_data_folder_in_cwd(synth_bench, realy_eval, baseline, tmp_path,
 
 def _write_prediction_keypoints(bench, pred_obj: Path, out_dir: Path, stems_counts: dict[str, int]) -> np.ndarray:
     from realy_build.core.keypoints import read_barycentric
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
 
     template = read_obj(bench.realy_data / "HIFI3D.obj")
     pred = read_obj(pred_obj)
@@ -357,7 +358,7 @@ def test_paper_protocol(synth_bench, realy_eval, baseline, tmp_path):
 
 
 def test_help_mentions_every_output(capsys):
-    from eval.cli import main
+    from realy_eval.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--help"])

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.pipeline import BASELINE, FAST, evaluate_subject, gicp, load_ground_truth, load_topology
-from eval.protocol import PAPER, REALY, REGIONS, SEVEN_KEYPOINTS
 from realy_build.core.transforms import Similarity, random_rotation
+from realy_eval.pipeline import BASELINE, FAST, evaluate_subject, gicp, load_ground_truth, load_topology
+from realy_eval.protocol import PAPER, REALY, REGIONS, SEVEN_KEYPOINTS
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
@@ -40,7 +40,7 @@ def _gt(bench, sid, protocol=REALY):
 
 
 def _retopo(bench, sid):
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
 
     return read_obj(bench / "ground_truth" / str(sid) / "retopo.obj").vertices
 

@@ -80,7 +80,7 @@ def test_case_is_the_measured_one(parity_case, case):
 
 
 def test_realy_protocol_matches_official(parity_case, case):
-    from eval.cli import main as realy_eval
+    from realy_eval.cli import main as realy_eval
 
     work, root, ids, pred = case
     save = work / "ours"

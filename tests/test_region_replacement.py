@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.pipeline import load_topology
-from eval.protocol import REALY, REGIONS
-from eval.replacement import run_experiment
+from realy_build.replacement import run_experiment
+from realy_eval.pipeline import load_topology
+from realy_eval.protocol import REALY, REGIONS
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"

@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 
 from realy_build.core import exr, png
-from realy_build.core.camera import Camera, intrinsics, look_at, rotation_angle_deg
+from realy_build.core.camera import Camera, intrinsics, look_at
 from realy_build.core.errors import InputError
-from realy_build.core.mesh_io import read_obj, write_obj
-from realy_build.render import plan_views
+from realy_build.core.obj import read_obj, write_obj
+from realy_build.core.transforms import rotation_angle_deg
 from realy_build.render_config import load_config
+from realy_build.rendering.plan import plan_views
 
 ROOT = Path(__file__).resolve().parents[1]
 ANCHOR_MENPO = Path(__file__).resolve().parents[2] / "shared" / "anchors" / "menpo3d_data"
@@ -73,7 +74,7 @@ def test_look_at_keeps_up_up_and_right_right(james):
     assert uv[0, 1] < 50 - 5 and abs(uv[0, 0] - 50) < 1e-9  # up is up the image
     assert uv[1, 0] > 50 + 5 and abs(uv[1, 1] - 50) < 1e-9  # +x is to the right
     assert np.linalg.det(cam.R) == pytest.approx(1.0)
-    from realy_build.data import read_ljson
+    from realy_build.core.keypoints import read_ljson
 
     front = plan_views(james, load_config("realy"), 0)[0]["camera"]
     lm = read_ljson(Path(james.path).with_name("james.ljson"))
@@ -165,7 +166,7 @@ def _markers(mesh, cam: Camera, n=6, radius=1.0):
 
 @pytest.fixture(scope="module")
 def rendered(bpy_mod, james, james_dir, tmp_path_factory):
-    from realy_build.render import render_subject
+    from realy_build.rendering.views import render_subject
 
     cfg = load_config("realy", FAST)
     front = plan_views(james, cfg, 0)[0]["camera"]
@@ -213,19 +214,19 @@ def test_outputs_and_manifest(rendered):
 def test_camera_round_trip_through_blender(bpy_mod, rendered):
     """K, R, t -> Blender camera object -> K, R, t. The recorded cameras are those Blender holds
     (float32 parameters), so they come back to 1e-9; any other camera comes back to float32 only."""
-    from realy_build.render import _set_camera, blender_camera
+    from realy_build.rendering.scene import blender_camera, set_camera
 
     bpy = bpy_mod
     out, manifest, _ = rendered
     cam_obj = bpy.data.objects["camera"]
     for v in manifest["views"]:
         cam = Camera.from_json(v)
-        _set_camera(bpy, cam_obj, cam)
+        set_camera(bpy, cam_obj, cam)
         back = blender_camera(cam_obj)
         for a, b in ((back.K, cam.K), (back.R, cam.R), (back.t, cam.t)):
             assert np.abs(a - b).max() < 1e-9
     raw = _rng_camera(3)
-    _set_camera(bpy, cam_obj, raw)
+    set_camera(bpy, cam_obj, raw)
     back = blender_camera(cam_obj)
     assert 0 < np.abs(back.t - raw.t).max() < 1e-3 * np.abs(raw.t).max()
 
@@ -283,7 +284,7 @@ def test_markers_appear_where_the_camera_projects_them(rendered):
 
 @pytest.mark.slow
 def test_same_seed_same_images(bpy_mod, james_dir, tmp_path):
-    from realy_build.render import render_subject
+    from realy_build.rendering.views import render_subject
 
     cfg = load_config("realy", FAST + SMALL + ["views.random=1"])
     with contextlib.redirect_stderr(io.StringIO()):
@@ -300,7 +301,7 @@ def test_blender_34_and_bpy_50_agree(bpy_mod, james_dir, tmp_path):
     blender = shutil.which("blender")
     if blender is None:
         pytest.skip("no `blender` binary on PATH (scripts/setup.sh installs Debian's)")
-    from realy_build.render import main
+    from realy_build.rendering.cli import main
 
     args = ["--mesh", str(james_dir / "james.obj"), "--config", "realy", "--seed", "2", "--quiet"]
     for o in FAST + SMALL + ["views.random=1"]:
@@ -329,7 +330,7 @@ def test_blender_34_and_bpy_50_agree(bpy_mod, james_dir, tmp_path):
 # -------------------------------------------------------------------------------- bad input
 
 def _run_main(args):
-    from realy_build.render import main
+    from realy_build.rendering.cli import main
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
@@ -392,8 +393,8 @@ def test_bad_input_one_line_and_no_partial_output(bpy_mod, james_dir, james, tmp
 def test_vertex_colours_and_plain_meshes(bpy_mod, james_dir, james, tmp_path):
     """A PLY with vertex colours is rendered with them; a mesh with neither texture nor colours
     gets the plain skin material and a warning."""
-    from realy_build.core.mesh_io import write_ply
-    from realy_build.render import render_subject
+    from realy_build.core.ply import write_ply
+    from realy_build.rendering.views import render_subject
 
     cfg = load_config("realy", FAST + SMALL + ["views.random=0", "output.crop_size=0"])
     colours = np.where((james.vertices[:, 0] > np.median(james.vertices[:, 0]))[:, None],

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +11,7 @@ import pytest
 
 from realy_build.core.geometry import SurfaceQuery, connected_components
 from realy_build.core.keypoints import read_barycentric, read_points
-from realy_build.core.mesh_io import read_obj
+from realy_build.core.obj import read_obj
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
@@ -25,9 +25,9 @@ pytestmark = pytest.mark.skipif(not (REALY_DATA / "HIFI3D.obj").is_file(),
 
 @pytest.fixture(scope="module")
 def hifi3d():
-    from realy_build.synth import load_synth_inputs
+    from realy_build.data import load_template_inputs
 
-    return load_synth_inputs("hifi3d", realy_data=REALY_DATA)
+    return load_template_inputs("hifi3d", realy_data=REALY_DATA)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def bench(hifi3d, tmp_path_factory):
     return root, truths
 
 
-@lru_cache(maxsize=None)
+@cache
 def _obj(path: Path):
     """Read an OBJ once per test session (the tests only read meshes, never change them)."""
     return read_obj(path)
@@ -55,7 +55,7 @@ def test_layout_files_exist_and_parse(bench):
     assert [t.subject_id for t in truths] == ["1", "2"]
     scales = np.loadtxt(root / "metrical_scale.txt")
     assert scales.shape == (N_SUBJECTS,)
-    assert np.allclose(scales, [t.metrical_scale for t in truths])
+    assert np.allclose(scales, [t.mm_per_unit for t in truths])
     assert np.all((scales > 8.0) & (scales < 11.0))  # ~9.7 mm/unit x [0.9, 1.1]
     meta = json.loads((root / "synth.json").read_text())
     assert meta["seed"] == 7 and meta["n_subjects"] == N_SUBJECTS and meta["template"] == "hifi3d"
@@ -133,7 +133,7 @@ def test_scan_density_and_raw_transform(bench):
         s, R, tv = tf["s"], np.array(tf["R"]), np.array(tf["t"])
         assert tf["scale"] == s  # also readable with realy_build.core.transforms.Similarity.from_json
         assert 0.5 <= s <= 2.0 and np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) > 0
-        assert np.linalg.norm(tv) * tf["metrical_scale"] <= 500.0 + 1e-6
+        assert np.linalg.norm(tv) * tf["mm_per_unit"] <= 500.0 + 1e-6
         assert np.abs(s * scan.vertices @ R.T + tv - raw.vertices).max() < 1e-6
         assert np.array_equal(raw.faces, scan.faces)
 
@@ -142,7 +142,7 @@ def test_retopo_is_a_plausible_smooth_deformation(bench, hifi3d):
     _, truths = bench
     tpl = hifi3d.mesh
     for t in truths:
-        d_mm = np.linalg.norm(t.retopo.vertices - tpl.vertices, axis=1) * t.metrical_scale
+        d_mm = np.linalg.norm(t.retopo.vertices - tpl.vertices, axis=1) * t.mm_per_unit
         assert 0.5 < np.median(d_mm) < 10.0 and d_mm.max() < 25.0
         v0, v1, f = tpl.vertices, t.retopo.vertices, tpl.faces
         n0 = np.cross(v0[f[:, 1]] - v0[f[:, 0]], v0[f[:, 2]] - v0[f[:, 0]])
@@ -162,6 +162,51 @@ def test_a_benchmark_knows_its_shape_model(bench, tmp_path):
     old.mkdir()
     (old / "synth.json").write_text(json.dumps(meta))
     assert not has_default_shape_model(old) and not has_default_shape_model(tmp_path / "missing")
+
+
+#: sha256 of `realy-build synth --template hifi3d -n 2 --seed 5 --density 1 --predictions P`, as made by
+#: the suite before the issue-12 restructuring (commit dc77e08): the data files must stay byte-identical
+#: (the JSON files changed on purpose: key names and "made_by").
+PINNED_SYNTH_SHA256 = {
+    "metrical_scale.txt": "dcf53fdf678c94e533aacb509503b7984b6bddb8de5a981f7ba710acfe330ead",
+    "REALY_HIFI3D_keypoints/1.obj": "d1963ceb182f81d8de8cbdff415d32949b5cab1d372bc3e7748491479c7fce88",
+    "REALY_HIFI3D_keypoints/2.obj": "36d5d769afa42124e7211eb8166b1c677444bec62842ada63ec6fb721c88c784",
+    "REALY_scan_region/1/cheek.obj": "3fffd055bb7bbddc68f76c68f111ed6893900b34d260a7cf1bb15bc94cf23169",
+    "REALY_scan_region/1/forehead.obj": "9efca25e45897cdef9fa5144964a9ae058891c47da5a7452fd98d697412b2e46",
+    "REALY_scan_region/1/mouth.obj": "6164d2ad80b23ce189b6b81c1d48d2c702323ad617db7926476668963f3f2420",
+    "REALY_scan_region/1/nose.obj": "427e397120bcaaa99a804989b84c711ee5ddc65d698e62a6069bbb4347495067",
+    "REALY_scan_region/2/nose.obj": "ca10b581748d0d74e96b5c7ac6348d990c6bb8eb742060885848d1f78eefc28e",
+    "ground_truth/1/scan.obj": "7df7232783e8e904820f3d30160d87d519d902735a2fbef728b92aad2dcbc5ad",
+    "ground_truth/1/scan_raw.obj": "ba4d775b1bb32a264604acee38a43d0e0a70d0b07c27dd000d106998bae55545",
+    "ground_truth/1/retopo.obj": "01241cedfd175fde6944aef661053b5ec1cd146231c24f8e40e090e22984c744",
+    "ground_truth/1/regions.npz": "97a105aab2f9c2d4d662ac98b8341c8f8229c8340c73182c2949d7b6aa8d0806",
+    "template_masks/cheek.txt": "0f5ed333f66da7f1dad06b3331f8a438d729cc3ba58cce84402b2661f00b1f10",
+    "template_masks/forehead.txt": "42b9e0d3340e60631d2ce4376e37321be110cc5f9f5851015a0f79304d294925",
+    "template_masks/mouth.txt": "ddd2a758f09920b455e1d50508bf9bd54cd1b398f9f6ceaaa05c3c1b71e914bc",
+    "template_masks/nose.txt": "25981ba6593c07b7db118bca8cbc21f62c9a118729d2cdebb3a2b9a2983eda66",
+    "template_masks/nostrils.txt": "804473c5879d4d28858e3dfc57815b3c9e032d3fca22f6b9ae23c0cffc0e83ea",
+    "predictions/1.obj": "18371e4846816f7c17553e978ebd22850719de3b6b7e810e71594ba89dc1a576",
+    "predictions/2.obj": "ed5d468e7aa03b495ce1c5376bc7a409f022d0f409a38fe06021884568436210",
+}
+
+
+def test_synth_cli_output_is_byte_identical_to_the_pinned_version(tmp_path):
+    """Behaviour kept through restructurings: the same command gives the same bytes as before."""
+    import contextlib
+    import hashlib
+    import io
+
+    from realy_build.cli import main
+
+    out = tmp_path / "bench"
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        code = main(["synth", "--template", "hifi3d", "--realy-data", str(REALY_DATA), "--out", str(out), "-n", "2",
+                     "--seed", "5", "--density", "1", "--predictions", str(out / "predictions"), "--quiet"])
+    assert code == 0
+    got = {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in PINNED_SYNTH_SHA256}
+    assert [n for n in got if got[n] != PINNED_SYNTH_SHA256[n]] == []
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["made_by"]["realy_suite"] and "mm_per_unit" in meta["subjects"][0]
 
 
 def test_same_seed_same_bytes_different_seed_differs(hifi3d, tmp_path):
@@ -205,7 +250,7 @@ def test_noise_and_holes(hifi3d, tmp_path):
     retopo, scan = read_obj(gt / "retopo.obj"), read_obj(gt / "scan.obj")
     with np.load(gt / "regions.npz") as z:
         foot = np.einsum("vc,vcd->vd", z["scan_bary"], retopo.vertices[retopo.faces[z["scan_tri"]]])
-    offset_mm = np.linalg.norm(scan.vertices - foot, axis=1) * t.metrical_scale
+    offset_mm = np.linalg.norm(scan.vertices - foot, axis=1) * t.mm_per_unit
     rms = float(np.sqrt(np.mean(offset_mm ** 2)))
     assert 0.9 * noise_mm < rms < 1.1 * noise_mm
     meta = json.loads((tmp_path / "synth.json").read_text())
@@ -217,7 +262,8 @@ def test_noise_and_holes(hifi3d, tmp_path):
 
 
 def test_region_swap(bench, hifi3d):
-    from realy_build.synth import make_region_swap_prediction, ring_distance
+    from realy_build.core.geometry import ring_distance
+    from realy_build.synth import make_region_swap_prediction
 
     _, (a, b) = bench
     rings = 2
@@ -255,7 +301,7 @@ def test_sample_predictions(bench, hifi3d, tmp_path):
                                     seed=1)
     for p, t in zip(preds, truths):
         back = p.transform.inverse().apply(read_obj(p.path).vertices)
-        err_mm = np.linalg.norm(back - t.retopo.vertices, axis=1) * t.metrical_scale
+        err_mm = np.linalg.norm(back - t.retopo.vertices, axis=1) * t.mm_per_unit
         assert 0.05 < np.median(err_mm) < 6.0
 
 

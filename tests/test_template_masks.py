@@ -10,10 +10,16 @@ import pytest
 
 from realy_build.core.errors import InputError
 from realy_build.core.geometry import PointQuery, vertex_adjacency
+from realy_build.core.layout import CAVITIES, REGIONS
 from realy_build.data import load_template
-from realy_build.template_masks import (CAVITY_NAMES, REGION_NAMES, TemplateMasks, _components,
-                                        generate_template_masks, load_template_masks, plot_template_masks,
-                                        save_template_masks)
+from realy_build.template_masks import (
+    TemplateMasks,
+    _components,
+    generate_template_masks,
+    load_template_masks,
+    plot_template_masks,
+    save_template_masks,
+)
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 
@@ -61,9 +67,9 @@ def built(request):
 
 def test_regions_present_and_connected(built):
     t, masks = built
-    assert set(masks.regions) == set(REGION_NAMES) and set(masks.cavities) == set(CAVITY_NAMES)
+    assert set(masks.regions) == set(REGIONS) and set(masks.cavities) == set(CAVITIES)
     n = t.mesh.n_vertices
-    for name in REGION_NAMES:
+    for name in REGIONS:
         idx = masks.regions[name]
         assert idx.size > 0.01 * n, name
         assert np.all(np.diff(idx) > 0), f"{name} not sorted/unique"
@@ -98,7 +104,7 @@ def test_overlap_bands_are_thin(built, pair):
     t, masks = built
     from scipy.spatial import cKDTree
 
-    from realy_build.template_masks import face_frame
+    from realy_build.core.face import face_frame
 
     scale = face_frame(t.keypoints).scale  # outer eye-corner distance, about 90 mm
     a, b = masks.vertex_mask(pair[0]), masks.vertex_mask(pair[1])
@@ -112,7 +118,7 @@ def test_overlap_bands_are_thin(built, pair):
 def test_cheek_is_an_annulus_around_the_mouth(built):
     """The cheek surrounds the mouth (chin below, the strip under the nose above) in one piece."""
     t, masks = built
-    from realy_build.template_masks import face_frame
+    from realy_build.core.face import face_frame
 
     fr = face_frame(t.keypoints)
     vc = fr.to_canonical(t.mesh.vertices)
@@ -156,7 +162,7 @@ def test_keypoints_interior(built):
 def test_region_geometry_in_face_frame(built):
     """Nose between the eyes and mouth, forehead above the cheek, all on the front of the face."""
     t, masks = built
-    from realy_build.template_masks import face_frame
+    from realy_build.core.face import face_frame
 
     fr = face_frame(t.keypoints)
     vc = fr.to_canonical(t.mesh.vertices)
@@ -164,7 +170,7 @@ def test_region_geometry_in_face_frame(built):
     cy = {k: vc[v, 1].mean() for k, v in masks.regions.items()}
     assert cy["forehead"] > cy["nose"] > cy["mouth"] and cy["forehead"] > cy["cheek"]
     assert abs(vc[masks.regions["nose"], 0].mean()) < 0.05  # centred
-    for name in REGION_NAMES:
+    for name in REGIONS:
         assert np.percentile(vc[masks.regions[name], 2], 5) > kc[:17, 2].min() - 0.2  # no back of the head
 
 
@@ -174,7 +180,7 @@ def test_save_load_roundtrip(built, tmp_path):
     meta = json.loads(meta_path.read_text())
     assert meta["format"] == "realy-suite template masks v1" and meta["index_base"] == 0
     assert meta["n_vertices"] == t.mesh.n_vertices
-    assert set(meta["regions"]) == set(REGION_NAMES) and set(meta["cavities"]) == set(CAVITY_NAMES)
+    assert set(meta["regions"]) == set(REGIONS) and set(meta["cavities"]) == set(CAVITIES)
     first = (tmp_path / "m" / "nose.txt").read_text().splitlines()[0]
     assert int(first) == masks.regions["nose"][0]
     back = load_template_masks(tmp_path / "m", n_vertices=t.mesh.n_vertices, faces=t.mesh.faces)
@@ -187,8 +193,8 @@ def test_save_load_roundtrip(built, tmp_path):
 
 
 def test_load_errors(tmp_path):
-    masks = TemplateMasks({k: np.array([0, 1, 2]) for k in REGION_NAMES},
-                          {k: np.array([], dtype=np.int64) for k in CAVITY_NAMES}, n_vertices=10)
+    masks = TemplateMasks({k: np.array([0, 1, 2]) for k in REGIONS},
+                          {k: np.array([], dtype=np.int64) for k in CAVITIES}, n_vertices=10)
     d = tmp_path / "m"
     save_template_masks(masks, d)
     assert load_template_masks(d, n_vertices=10).cavities["nostrils"].size == 0
@@ -221,7 +227,7 @@ def test_works_with_68_keypoints_on_hifi3d():
     t = _template("hifi3d")
     masks = generate_template_masks(t.mesh, t.keypoints[:68])
     full = _CACHE.get("hifi3d", (None, generate_template_masks(t.mesh, t.keypoints)))[1]
-    for name in REGION_NAMES:
+    for name in REGIONS:
         a, b = set(masks.regions[name].tolist()), set(full.regions[name].tolist())
         assert len(a & b) / len(a | b) > 0.8, name  # the extras refine, they do not define, the regions
 

@@ -19,8 +19,10 @@ import pytest
 
 from realy_build.core.errors import InputError
 from realy_build.core.keypoints import read_points
-from realy_build.core.mesh_io import Mesh, read_obj, write_obj
-from realy_build.masks import NOSE_TIP, REGIONS, disk_radius, transfer, write_subject
+from realy_build.core.layout import REGIONS
+from realy_build.core.mesh import Mesh
+from realy_build.core.obj import read_obj, write_obj
+from realy_build.masks import NOSE_TIP, disk_radius, transfer, write_subject
 from realy_build.wrap import WrapOptions, remove_spikes, thin_plate_warp, wrap
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
@@ -30,11 +32,11 @@ LANDMARK_NOISE_MM = 0.5
 
 
 def _inputs(bench: Path):
-    from realy_build.cli import _facial_faces
-    from realy_build.synth import load_synth_inputs
+    from realy_build.data import load_template_inputs
+    from realy_build.template_masks import face_part_mask
 
-    inputs = load_synth_inputs("hifi3d", None, REALY_DATA, bench / "template_masks")
-    return inputs, _facial_faces(inputs, 12.0)
+    inputs = load_template_inputs("hifi3d", None, REALY_DATA, bench / "template_masks")
+    return inputs, face_part_mask(inputs.mesh, inputs.masks, inputs.mm_per_unit)
 
 
 def _synth(root: Path, n: int, density: int, noise: float, seed: int, holes: int = 0) -> Path:
@@ -143,7 +145,7 @@ def test_layout_files_are_the_official_layout(wrapped):
 @pytest.mark.slow
 def test_evaluation_of_s_l_on_the_written_layout(wrapped, tmp_path):
     """Evaluating S_L itself on the layout written gives < 0.1 mm per region."""
-    from eval.cli import main as eval_main
+    from realy_eval.cli import main as eval_main
 
     layout = wrapped["layout"]
     preds = tmp_path / "pred"
@@ -177,6 +179,39 @@ def test_thin_plate_warp_interpolates_and_keeps_affine_maps():
     affine_residual = np.linalg.norm(H @ np.linalg.lstsq(H, bent, rcond=None)[0] - bent)
     smooth = thin_plate_warp(src, bent, [src], smoothing=1.0)[0]
     assert 1e-3 < np.linalg.norm(smooth - bent) < affine_residual
+
+
+def _thin_plate_reference(src, dst, pts, smoothing):
+    """The 3D thin-plate spline solved directly: f(x) = sum_j c_j |x - src_j| + a_0 + a^T x with
+    (|r_ij| - smoothing I) c + P a = dst and P^T c = 0 (P = [1, src]), by numpy.linalg.solve."""
+    m = len(src)
+    K = np.sqrt(((src[:, None, :] - src[None, :, :]) ** 2).sum(-1)) - smoothing * np.eye(m)
+    P = np.hstack([np.ones((m, 1)), src])
+    system = np.block([[K, P], [P.T, np.zeros((4, 4))]])
+    coef = np.linalg.solve(system, np.vstack([dst, np.zeros((4, 3))]))
+    c, a = coef[:m], coef[m:]
+    # the smoothing spline misses the data by smoothing * c (the normal equations, checked here)
+    np.testing.assert_allclose(np.sqrt(((src[:, None] - src[None]) ** 2).sum(-1)) @ c + P @ a, dst + smoothing * c,
+                               atol=1e-10)
+    r = np.sqrt(((pts[:, None, :] - src[None, :, :]) ** 2).sum(-1))
+    return r @ c + np.hstack([np.ones((len(pts), 1)), pts]) @ a
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 3e-3, 0.5])
+def test_thin_plate_warp_matches_a_direct_solve(smoothing):
+    """Against an independent solve of the spline's linear system, on the wrap's kind of input (85
+    keypoints in a unit-size box, the default smoothing among others): a different kernel, sign
+    or scale of the smoothing, or a missing affine part would all show."""
+    rng = np.random.default_rng(11)
+    src = rng.uniform(-0.3, 0.3, size=(85, 3))
+    dst = src @ (np.eye(3) + 0.05 * rng.normal(size=(3, 3))).T + 0.02 * rng.normal(size=src.shape)
+    pts = rng.uniform(-0.5, 0.5, size=(400, 3))
+    out, at_src = thin_plate_warp(src, dst, [pts, src], smoothing)
+    np.testing.assert_allclose(out, _thin_plate_reference(src, dst, pts, smoothing), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(at_src, _thin_plate_reference(src, dst, src, smoothing), rtol=0, atol=1e-11)
+    if smoothing:  # and the smoothing matters at this scale: the opposite sign is far off
+        flipped = _thin_plate_reference(src, dst, pts, -smoothing)
+        assert np.abs(out - flipped).max() > 1e-4
 
 
 def test_spike_removal_restores_displaced_vertices():

@@ -18,7 +18,6 @@ stores can be read back exactly. Only numpy: this module is imported inside Blen
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +61,7 @@ class Camera:
         cam = (rays * z).T
         return (cam - self.t) @ self.R
 
-    def cropped(self, x0: float, y0: float, side: float, size: int) -> "Camera":
+    def cropped(self, x0: float, y0: float, side: float, size: int) -> Camera:
         """The camera of the square window [x0, x0 + side) x [y0, y0 + side) (pixel-edge units,
         i.e. x0 = -0.5 is the image's left edge) resampled to ``size`` x ``size`` pixels."""
         s = size / side
@@ -97,7 +96,7 @@ class Camera:
 
     @classmethod
     def from_blender(cls, lens: float, sensor_width: float, shift_x: float, shift_y: float, width: int,
-                     height: int, location, quaternion) -> "Camera":
+                     height: int, location, quaternion) -> Camera:
         """Inverse of :meth:`blender_intrinsics` and :meth:`blender_pose`, in float64.
 
         Fed with the float32 values a Blender camera holds, this gives exactly the camera Blender
@@ -120,7 +119,7 @@ class Camera:
                 "height": self.height, "conventions": CONVENTIONS, **extra}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Camera":
+    def from_json(cls, d: dict) -> Camera:
         return cls(np.array(d["K"], dtype=np.float64), np.array(d["R"], dtype=np.float64),
                    np.array(d["t"], dtype=np.float64), int(d["width"]), int(d["height"]))
 
@@ -178,12 +177,6 @@ def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
 
 
-def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """The angle of the relative rotation Ra Rb^T (the 'combined' angle between two views)."""
-    c = (np.trace(Ra @ Rb.T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def orbit(frontal: Camera, target: np.ndarray, rotation: np.ndarray) -> Camera:
     """The frontal camera moved rigidly by ``rotation`` (world frame) about ``target``."""
     target = np.asarray(target, float)
@@ -214,5 +207,56 @@ def sample_view_rotations(seed: int, n: int, min_angle_deg: float, max_angle_deg
     return out
 
 
-def dumps(d: dict) -> str:
-    return json.dumps(d, indent=1)
+# ------------------------------------------------------------------------------------ framing
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def centred_intrinsics(focal_px: float, size: int) -> np.ndarray:
+    """K of a square ``size`` x ``size`` image with the optical axis through its centre (OpenCV
+    pixel-centre convention: the centre is at ``(size - 1) / 2``)."""
+    c = (size - 1) / 2.0
+    return intrinsics(focal_px, focal_px, c, c)
+
+
+def distance_to_fit(extent: float, K: np.ndarray, size: int, fill: float, depth: float = 0.0) -> float:
+    """Camera distance at which an object of ``extent`` (across the image) spans ``fill`` of a
+    ``size``-pixel image under the focal length of ``K``, plus ``depth`` (the object's own depth in
+    front of the point looked at)."""
+    return extent * K[0, 0] / (fill * size) + depth
+
+
+def fit_camera(vertices: np.ndarray, K: np.ndarray, width: int, height: int, forward: np.ndarray, up: np.ndarray,
+               fill: float) -> tuple[Camera, np.ndarray]:
+    """The camera looking along ``forward`` at the bounding-box centre of ``vertices`` from the
+    distance at which their projection spans ``fill`` of the image (bisection on the projected
+    span); returns the camera and the point it looks at."""
+    fwd, up = _unit(forward), _unit(up)
+    v = vertices if len(vertices) <= 20000 else vertices[np.linspace(0, len(vertices) - 1, 20000).astype(int)]
+    target = (v.min(axis=0) + v.max(axis=0)) / 2
+    depth_extent = np.abs((v - target) @ fwd).max()
+
+    def span(d):
+        cam = look_at(K, width, height, target - fwd * d, target, up)
+        uv, z = cam.project(v)
+        return max((uv[:, 0].max() - uv[:, 0].min()) / width, (uv[:, 1].max() - uv[:, 1].min()) / height)
+
+    lo, hi = depth_extent * 1.05 + 1e-9, depth_extent * 2 + 1.0
+    while span(hi) > fill:
+        hi *= 2
+    for _ in range(60):  # bisection: the span shrinks as the camera backs away
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if span(mid) > fill else (lo, mid)
+    return look_at(K, width, height, target - fwd * hi, target, up), target
+
+
+def pixel_rays(cam: Camera, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and unit directions (world frame) of the rays through pixels ``uv`` (n, 2)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    d_cam = np.linalg.solve(cam.K, np.vstack([uv.T, np.ones(len(uv))])).T
+    d = d_cam @ cam.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.repeat(cam.centre[None], len(uv), axis=0), d

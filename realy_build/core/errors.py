@@ -28,13 +28,10 @@ class SubjectError(Exception):
         parts.append(self.problem)
         return ": ".join(parts)
 
-    def __str__(self) -> str:  # pragma: no cover - trivial
-        return self.line()
-
 
 class InputError(SubjectError, ValueError):
     """Bad input data: a file that is missing, malformed or inconsistent."""
 
-    def with_subject(self, subject: str) -> "InputError":
+    def with_subject(self, subject: str) -> InputError:
         """The same error with the subject filled in (keeps an existing one)."""
         return InputError(self.problem, self.path, self.subject if self.subject is not None else subject)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .mesh_io import atomic_path
+from .fileio import atomic_path, parse_bytes
 
 MAGIC = 20000630
 _COMPRESSIONS = ["NONE", "RLE", "ZIPS", "ZIP", "PIZ", "PXR24", "B44", "B44A", "DWAA", "DWAB",
@@ -164,14 +164,7 @@ def _part_layout(attrs: dict, path: Path) -> dict:
 
 def read_exr(path) -> dict:
     """Read all channels of a scanline EXR (single- or multi-part) as ``{name: 2-D array}``."""
-    path = Path(path)
-    buf = path.read_bytes()
-    try:
-        return _read(buf, path)
-    except InputError:
-        raise
-    except (ValueError, KeyError, IndexError, struct.error, zlib.error) as exc:
-        raise InputError(f"not a readable OpenEXR file ({type(exc).__name__}: {exc})", path) from None
+    return parse_bytes(path, _read, "OpenEXR", (ValueError, KeyError, IndexError, struct.error, zlib.error))
 
 
 def _read(buf: bytes, path: Path) -> dict:

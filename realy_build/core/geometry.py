@@ -175,6 +175,50 @@ def connected_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.nd
     return cc(graph.tocsr(), directed=False)
 
 
+def largest_piece(faces: np.ndarray, n_vertices: int, face_mask: np.ndarray | None = None,
+                  count: str = "faces") -> np.ndarray:
+    """Boolean mask over ``faces``: the connected piece (of the faces ``face_mask`` selects, all by
+    default) with the most faces (``count="faces"``) or the most vertices (``count="vertices"``).
+    Pieces connect through shared vertices; a tie goes to the piece of the lowest-numbered vertex."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    sel = np.arange(faces.shape[0]) if face_mask is None else np.flatnonzero(face_mask)
+    out = np.zeros(faces.shape[0], dtype=bool)
+    if sel.size == 0:
+        return out
+    _, labels = connected_components(faces[sel], n_vertices)
+    face_label = labels[faces[sel, 0]]
+    if count == "faces":
+        sizes = np.bincount(face_label)
+    elif count == "vertices":
+        sizes = np.bincount(labels[np.unique(faces[sel])])
+    else:
+        raise ValueError(f"count must be 'faces' or 'vertices', not {count!r}")
+    out[sel[face_label == int(np.argmax(sizes))]] = True
+    return out
+
+
+def grow_rings(mask: np.ndarray, adjacency: sp.spmatrix, rings: int) -> np.ndarray:
+    """``mask`` (boolean over vertices) grown by ``rings`` rings of edge neighbours."""
+    out = np.array(mask, dtype=bool)
+    for _ in range(int(rings)):
+        out = out | (adjacency @ out.astype(np.float64) > 0)
+    return out
+
+
+def ring_distance(faces: np.ndarray, n_vertices: int, seeds: np.ndarray, max_rings: int) -> np.ndarray:
+    """Edge-ring distance of every vertex from the ``seeds`` set (0 inside; ``max_rings+1`` = farther)."""
+    adj = vertex_adjacency(faces, n_vertices)
+    dist = np.full(n_vertices, max_rings + 1, dtype=np.int64)
+    reached = np.zeros(n_vertices, dtype=bool)
+    reached[np.asarray(seeds, dtype=np.int64)] = True
+    dist[reached] = 0
+    for r in range(1, max_rings + 1):
+        grown = grow_rings(reached, adj, 1)
+        dist[grown & ~reached] = r
+        reached = grown
+    return dist
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals."""
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])

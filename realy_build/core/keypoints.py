@@ -1,8 +1,8 @@
-"""Keypoint files: REALY barycentric files, vertex-index lists, and plain point rows.
+"""Keypoint files: REALY barycentric files, vertex-index lists, plain point rows, menpo ``.ljson``.
 
 REALY barycentric format (``HIFI3D.txt`` and friends): a JSON list of ``[triangle, b1, b2]``, one
 row per keypoint; the point is ``b1*v0 + b2*v1 + (1-b1-b2)*v2`` over the three corners of that
-triangle, triangles counted after splitting quads ``(0,1,2),(0,2,3)`` (see :mod:`mesh_io`).
+triangle, triangles counted after splitting quads ``(0,1,2),(0,2,3)`` (see :mod:`realy_build.core.mesh`).
 Keypoints 0..67 follow iBUG-68 order; 68..84 are REALY's extra cheek/nose points.
 """
 
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .obj import read_vertex_rows
 
 N_IBUG = 68
 N_REALY = 85
@@ -42,7 +43,7 @@ class BarycentricKeypoints:
                 "triangles (prediction topology does not match the keypoint file)", path, subject)
 
     @classmethod
-    def from_vertex_indices(cls, indices: np.ndarray, faces: np.ndarray) -> "BarycentricKeypoints":
+    def from_vertex_indices(cls, indices: np.ndarray, faces: np.ndarray) -> BarycentricKeypoints:
         """Express keypoints given as vertex indices in barycentric form (weight 1 on a corner)."""
         indices = np.asarray(indices, dtype=np.int64)
         tri_of_vertex = np.full(int(faces.max()) + 1, -1, dtype=np.int64)
@@ -85,8 +86,7 @@ def read_points(path: str | Path, subject: str | None = None, expected: tuple[in
         if path.suffix == ".npy":
             pts = np.load(path, allow_pickle=False)
         elif path.suffix == ".obj":
-            rows = [ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")]
-            pts = np.array(rows, dtype=np.float64)
+            pts = read_vertex_rows(path, subject)
         else:
             pts = np.loadtxt(path, dtype=np.float64, ndmin=2, delimiter=None)
     except (ValueError, OSError) as exc:
@@ -94,6 +94,8 @@ def read_points(path: str | Path, subject: str | None = None, expected: tuple[in
     pts = np.asarray(pts, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"expected one 'x y z' row per keypoint, got an array of shape {pts.shape}", path, subject)
+    if pts.shape[0] == 0:
+        raise InputError("no keypoints in the file", path, subject)
     if not np.isfinite(pts).all():
         raise InputError("keypoints contain NaN or infinite values", path, subject)
     if expected is not None and pts.shape[0] not in expected:
@@ -118,3 +120,58 @@ def read_keypoint_definition(path: str | Path, faces: np.ndarray | None = None,
     except ValueError as exc:
         raise InputError(f"cannot parse vertex indices ({exc})", path, subject) from None
     return BarycentricKeypoints.from_vertex_indices(idx.ravel(), faces)
+
+
+#: Label groups of menpo's ljson files, in the order that gives iBUG-68 point order.
+_LJSON_GROUP_ORDER = (
+    ("jaw", "chin"),
+    ("left_eyebrow", "leyebrow"),
+    ("right_eyebrow", "reyebrow"),
+    ("nose",),
+    ("left_eye", "leye"),
+    ("right_eye", "reye"),
+    ("mouth",),
+)
+
+
+def read_ljson(path: str | Path, subject: str | None = None) -> np.ndarray:
+    """Read 68 landmarks (68, 3) in iBUG order from a menpo ``.ljson`` file.
+
+    Point order is rebuilt from the label groups (jaw/chin, left/right eyebrow, nose, left/right
+    eye, mouth, in that order, each with a ``mask`` of point indices), so both menpo's iBUG-ordered
+    ``template.ljson`` and the grouped ``james.ljson`` come out in iBUG-68 order.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("landmark file not found", path, subject)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        groups = doc["groups"] if "groups" in doc else {"": doc}
+        group = next(iter(groups.values()))
+        pts = np.asarray(group["landmarks"]["points"], dtype=np.float64)
+        labels = {str(lb["label"]).lower(): [int(i) for i in lb["mask"]] for lb in group.get("labels", [])}
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, StopIteration, AttributeError) as exc:
+        raise InputError(f"not a menpo ljson landmark file ({exc.__class__.__name__}: {exc})", path, subject) from None
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise InputError(f"landmark points have shape {pts.shape}, expected (68, 3)", path, subject)
+    if pts.shape[1] == 2:
+        raise InputError("2D landmarks; a template needs 3D points", path, subject)
+    order = None
+    if labels:
+        masks = []
+        for names in _LJSON_GROUP_ORDER:
+            hit = next((labels[n] for n in names if n in labels), None)
+            if hit is None:
+                masks = None
+                break
+            masks.append(hit)
+        if masks is not None:
+            order = np.concatenate([np.asarray(m, dtype=np.int64) for m in masks])
+    if order is None:
+        order = np.arange(pts.shape[0])
+    if order.size != 68 or sorted(order.tolist()) != list(range(pts.shape[0])) or pts.shape[0] != 68:
+        raise InputError(f"expected 68 iBUG landmarks in groups jaw..mouth, got {pts.shape[0]} points", path, subject)
+    pts = pts[order]
+    if not np.isfinite(pts).all():
+        raise InputError("landmarks contain NaN or infinite values (missing points?)", path, subject)
+    return pts

@@ -38,7 +38,7 @@ class NicpStage:
     landmark_decay: float = 0.0  # landmark weight * exp(-decay * steps taken so far in all stages)
     stiffness_diag: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)  # G; the last is gamma
     epsilon: float = 1.0  # stop the stage when ||X - X_prev||_F <= epsilon
-    max_steps: int | None = None  # None: until converged (bounded by the solver's safety cap)
+    max_steps: int | None = None  # steps at most in this stage (None: until epsilon; nicp's max_steps_cap bounds all)
 
 
 @dataclass

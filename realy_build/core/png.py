@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .mesh_io import atomic_path
+from .fileio import atomic_path, parse_bytes
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _COLOR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}  # samples per pixel -> PNG colour type
@@ -64,14 +64,7 @@ def write_png(path, image: np.ndarray) -> None:
 
 def read_png(path) -> np.ndarray:
     """Read an 8-bit non-interlaced PNG as uint8 (H, W) gray or (H, W, C) with C = 2, 3 or 4."""
-    path = Path(path)
-    buf = path.read_bytes()
-    try:
-        return _read(buf, path)
-    except InputError:
-        raise
-    except (ValueError, IndexError, struct.error, zlib.error) as exc:
-        raise InputError(f"not a readable PNG file ({type(exc).__name__}: {exc})", path) from None
+    return parse_bytes(path, _read, "PNG", (ValueError, IndexError, struct.error, zlib.error))
 
 
 def _read(buf: bytes, path: Path) -> np.ndarray:

@@ -99,7 +99,7 @@ class ReusingSolver:
         z = self._factor.solve(r)
         p = z.copy()
         rz = np.einsum("ij,ij->j", r, z)
-        for it in range(1, self.max_cg + 1):
+        for _ in range(1, self.max_cg + 1):
             Kp = K @ p
             pKp = np.einsum("ij,ij->j", p, Kp)
             pKp[pKp == 0] = 1.0

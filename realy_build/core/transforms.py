@@ -19,11 +19,11 @@ class Similarity:
     def apply(self, points: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(points) @ self.R.T + self.t
 
-    def inverse(self) -> "Similarity":
+    def inverse(self) -> Similarity:
         Rt = self.R.T
         return Similarity(1.0 / self.scale, Rt, -(Rt @ self.t) / self.scale)
 
-    def compose(self, first: "Similarity") -> "Similarity":
+    def compose(self, first: Similarity) -> Similarity:
         """``self ∘ first`` (apply ``first``, then ``self``)."""
         return Similarity(self.scale * first.scale, self.R @ first.R, self.scale * (self.R @ first.t) + self.t)
 
@@ -37,11 +37,11 @@ class Similarity:
         return {"scale": float(self.scale), "R": self.R.tolist(), "t": self.t.tolist()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Similarity":
+    def from_json(cls, d: dict) -> Similarity:
         return cls(float(d["scale"]), np.asarray(d["R"], dtype=float), np.asarray(d["t"], dtype=float))
 
     @classmethod
-    def identity(cls) -> "Similarity":
+    def identity(cls) -> Similarity:
         return cls(1.0, np.eye(3), np.zeros(3))
 
 
@@ -109,8 +109,10 @@ def realy_similarity(source: np.ndarray, target: np.ndarray, weights: np.ndarray
     return Similarity(scale, R, t)
 
 
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle of a rotation matrix in degrees."""
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray | None = None) -> float:
+    """Angle in degrees of the rotation ``Ra`` or, given ``Rb``, of the relative rotation ``Ra Rb^T``
+    (the angle between two camera or pose orientations)."""
+    R = np.asarray(Ra) if Rb is None else np.asarray(Ra) @ np.asarray(Rb).T
     c = (np.trace(R) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
@@ -128,8 +130,25 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def random_pose(rng: np.random.Generator, scale_range: tuple[float, float] = (0.5, 2.0),
-                translation: float = 500.0) -> Similarity:
-    """A random similarity for pose-invariance studies: scale log-uniform in ``scale_range``,
-    rotation uniform over SO(3), translation uniform in the cube [-translation, translation]^3."""
-    s = float(np.exp(rng.uniform(np.log(scale_range[0]), np.log(scale_range[1]))))
-    return Similarity(s, random_rotation(rng), rng.uniform(-translation, translation, 3))
+                translation: float = 500.0, scale_law: str = "log-uniform",
+                translation_law: str = "cube") -> Similarity:
+    """A random similarity, drawn in this order: the scale in ``scale_range`` (``"log-uniform"`` or
+    ``"uniform"``), a rotation uniform over SO(3), then the translation: uniform in the cube
+    [-translation, translation]^3 (``"cube"``), or of uniformly random direction and a length uniform
+    in [0, translation] (``"radial"``, the synthetic benchmarks' law)."""
+    lo, hi = scale_range
+    if scale_law == "log-uniform":
+        s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    elif scale_law == "uniform":
+        s = float(rng.uniform(lo, hi))
+    else:
+        raise ValueError(f"scale_law must be 'log-uniform' or 'uniform', not {scale_law!r}")
+    R = random_rotation(rng)
+    if translation_law == "cube":
+        t = rng.uniform(-translation, translation, 3)
+    elif translation_law == "radial":
+        d = rng.standard_normal(3)
+        t = d / np.linalg.norm(d) * rng.uniform(0.0, translation)
+    else:
+        raise ValueError(f"translation_law must be 'cube' or 'radial', not {translation_law!r}")
+    return Similarity(s, R, t)

@@ -24,9 +24,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from realy_build.core.geometry import SurfaceQuery
-
-from .pipeline import Topology, evaluate_subject, load_ground_truth
-from .protocol import REGIONS, Protocol
+from realy_build.core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR
+from realy_eval.pipeline import Topology, evaluate_subject, load_ground_truth
+from realy_eval.protocol import REGIONS, Protocol
 
 METHODS = ("gICP", "rICP", "bICP")
 
@@ -58,7 +58,7 @@ def evaluate_replacement(prediction_vertices: np.ndarray, retopo_vertices: np.nd
     ``region_vertices[r]``: template vertex indices of region r; ``region_truth[r]``: the scan
     region's vertices as written (``points``) with their S_L triangle (``tri``) and weights (``bary``).
     """
-    gt = load_ground_truth(subject_id, bench_root / "REALY_HIFI3D_keypoints", bench_root / "REALY_scan_region",
+    gt = load_ground_truth(subject_id, bench_root / KEYPOINT_DIR, bench_root / REGION_DIR,
                            scales, protocol)
     res = evaluate_subject(prediction_vertices, topology, gt, protocol)
     faces = topology.mesh.faces
@@ -76,7 +76,7 @@ def evaluate_replacement(prediction_vertices: np.ndarray, retopo_vertices: np.nd
         assert d.max() < 1e-5, "scan region vertices do not match the ground truth"
         tri, bary = truth["tri"][idx], truth["bary"][idx]
         Vr = rr.ricp_transform.apply(Vg)
-        s = gt.scale_mm
+        s = gt.mm_per_unit
         tv = region_vertices[r]
         align["gICP"][r] = float(np.linalg.norm(Vg[tv] - retopo_vertices[tv], axis=1).mean() * s)
         align["rICP"][r] = align["bICP"][r] = float(np.linalg.norm(Vr[tv] - retopo_vertices[tv], axis=1).mean() * s)
@@ -120,14 +120,14 @@ def run_experiment(bench_root: str | Path, topology: Topology, masks, protocol: 
     default B's region keeps its place, as when one subject's S_L vertices replace another's in
     the common template frame.
     """
-    from realy_build.core.mesh_io import read_obj
+    from realy_build.core.obj import read_obj
     from realy_build.core.transforms import Similarity, random_rotation
     from realy_build.synth import make_region_swap_prediction, read_subject_truth
 
     bench_root = Path(bench_root)
-    scales = np.loadtxt(bench_root / "metrical_scale.txt", ndmin=1)
+    scales = np.loadtxt(bench_root / METRICAL_SCALE_FILE, ndmin=1)
     if subjects is None:
-        subjects = sorted((p.name for p in (bench_root / "ground_truth").iterdir() if p.is_dir()), key=int)
+        subjects = sorted((p.name for p in (bench_root / GROUND_TRUTH_DIR).iterdir() if p.is_dir()), key=int)
     truths = {s: read_subject_truth(bench_root, s) for s in subjects}
     rng = np.random.default_rng(seed)
     rows = []
@@ -136,7 +136,7 @@ def run_experiment(bench_root: str | Path, topology: Topology, masks, protocol: 
         ta = truths[a]
         region_truth = {}
         for r in REGIONS:
-            pts = read_obj(bench_root / "REALY_scan_region" / a / f"{r}.obj").vertices
+            pts = read_obj(bench_root / REGION_DIR / a / f"{r}.obj").vertices
             region_truth[r] = {"points": pts, "tri": ta["arrays"][f"{r}_tri"], "bary": ta["arrays"][f"{r}_bary"]}
         for replaced in regions:
             pred = make_region_swap_prediction(ta["retopo"], truths[b]["retopo"], masks, replaced,

@@ -1,0 +1,331 @@
+"""Writing a synthetic benchmark in the REALY layout (keypoints, region crops, metrical scales)
+with its ``ground_truth/`` folder, and reading that truth back."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import provenance
+from ..core.errors import InputError
+from ..core.face import OUTER_EYE_DISTANCE_MM, OUTER_EYE_KEYPOINTS, mm_per_unit_from_keypoints
+from ..core.fileio import atomic_path, staged_dir, write_text_atomic
+from ..core.geometry import largest_piece, vertex_normals
+from ..core.keypoints import BarycentricKeypoints
+from ..core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR, REGIONS
+from ..core.mesh import Mesh
+from ..core.obj import read_obj, write_obj, write_points_obj
+from ..core.transforms import Similarity, random_pose
+from ..template_masks import face_part, region_vertex_sets
+from .options import (
+    MAX_JITTER,
+    MIN_METRICAL_SCALE_LINES,
+    NPZ_DATE,
+    SYNTH_FORMAT,
+    SYNTH_JSON,
+    RegionTruth,
+    SubjectTruth,
+    SynthOptions,
+)
+from .shape import ShapeModel, build_shape_model, sample_retopo
+from .subdivide import Subdivision, build_subdivision
+
+
+def _in_set(faces: np.ndarray, vertices: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Faces whose three vertices are all in ``vertices``."""
+    mask = np.zeros(n_vertices, dtype=bool)
+    mask[np.asarray(vertices, dtype=np.int64)] = True
+    return mask[faces].all(axis=1)
+
+
+def save_npz_deterministic(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez`` without timestamps (atomic): identical arrays give identical bytes."""
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+        for key in arrays:
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=NPZ_DATE)
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+
+
+def _write_json(path: Path, data: Any) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+# ---------------------------------------------------------------------------------- benchmark
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    face_tri: np.ndarray
+    subdivision: Subdivision
+    model: ShapeModel
+    mm_per_unit: float
+    region_vertices: dict[str, np.ndarray]
+    region_faces: dict[str, np.ndarray]  # bool over template faces
+    keypoints: np.ndarray
+
+
+def _prepare(template: Mesh, keypoint_def: BarycentricKeypoints, masks, options: SynthOptions) -> _Prepared:
+    keypoint_def.check_topology(template.n_faces)
+    keypoints = keypoint_def.evaluate(template.vertices, template.faces)
+    mpu = options.mm_per_unit or mm_per_unit_from_keypoints(keypoints)
+    regions = region_vertex_sets(masks)
+    for name, idx in regions.items():
+        if idx.size and (idx.min() < 0 or idx.max() >= template.n_vertices):
+            raise InputError(f"template mask {name!r} refers to vertex {int(idx.max())} but the template has "
+                             f"{template.n_vertices} vertices (masks made for another template?)")
+    face_tri = face_part(template, masks, options.face_margin_mm / mpu)
+    if face_tri.size == 0:
+        raise InputError("the template's face part is empty: check the template masks")
+    region_faces = {r: _in_set(template.faces, v, template.n_vertices) for r, v in regions.items()}
+    sub = build_subdivision(template.faces, face_tri, int(options.density))
+    model = build_shape_model(template, keypoints, face_tri, mpu, options.bumps)
+    return _Prepared(face_tri, sub, model, mpu, regions, region_faces, keypoints)
+
+
+def _subject_rng(seed: int, index: int) -> np.random.Generator:
+    """One independent stream per subject: subject i is the same whatever the number of subjects."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+def _express_in_faces(template_faces: np.ndarray, tri: np.ndarray, bary: np.ndarray, crop_faces: np.ndarray,
+                      crop_source: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Re-express crop vertices in the source triangle of a crop face that uses them.
+
+    A scan vertex on a template edge or corner is stored in one adjacent template triangle, which may
+    lie outside the region; here every crop vertex gets a triangle of the crop (so of the region),
+    with the same point (its weights move to the corners the two triangles share).
+    """
+    n = tri.shape[0]
+    pick = np.zeros(n, dtype=np.int64)
+    pick[crop_faces.ravel()] = np.repeat(crop_source, 3)
+    old_corners = template_faces[tri]  # (n, 3)
+    new_corners = template_faces[pick]
+    same = old_corners[:, :, None] == new_corners[:, None, :]  # (n, old, new)
+    w = np.einsum("nc,nck->nk", bary, same.astype(np.float64))
+    lost = np.abs(bary.sum(axis=1) - w.sum(axis=1))
+    if lost.size and lost.max() > 1e-12:  # pragma: no cover - a crop face always contains its vertices
+        raise AssertionError("a crop vertex does not lie on its crop face's source triangle")
+    return pick, w
+
+
+def _make_subject(index: int, template: Mesh, keypoint_def: BarycentricKeypoints, prep: _Prepared,
+                  options: SynthOptions, seed: int, out_root: Path) -> SubjectTruth:
+    sid = str(index)
+    rng = _subject_rng(seed, index)
+    size_factor = float(rng.uniform(*options.size_factor_range))
+    ms = prep.mm_per_unit * size_factor  # mm per scan unit for this subject
+
+    # S_L, rounded to what its OBJ stores so the scan lies on the written surface too
+    retopo_v, params = sample_retopo(template, prep.model, ms, options, rng)
+    retopo_v = np.round(retopo_v, options.precision)
+    retopo = template.copy(retopo_v)
+    keypoints = keypoint_def.evaluate(retopo_v, template.faces)
+
+    # S_H: subdivided face part, new vertices jittered inside S_L's triangles
+    sub = prep.subdivision
+    bary = sub.barycentric(rng, options.jitter)
+    src = sub.src_face
+    scan_v = np.einsum("vc,vcd->vd", bary, retopo_v[template.faces[src]])
+    scan_f = sub.sub_faces
+    face_src = sub.sub_source
+
+    # holes: disks around random scan points inside the regions
+    if options.holes > 0:
+        in_regions = np.zeros(template.n_faces, dtype=bool)
+        for mask in prep.region_faces.values():
+            in_regions |= mask
+        cand = np.flatnonzero(in_regions[src])
+        if cand.size:
+            centres = scan_v[rng.choice(cand, size=int(options.holes), replace=True)]
+            radii = rng.uniform(*options.hole_radius_mm, size=int(options.holes)) / ms
+            gone = np.zeros(scan_v.shape[0], dtype=bool)
+            tree = cKDTree(scan_v)
+            for c, r in zip(centres, radii):
+                gone[tree.query_ball_point(c, r)] = True
+            keep = ~gone[scan_f].any(axis=1)
+            scan_f, face_src = scan_f[keep], face_src[keep]
+            used = np.unique(scan_f)
+            remap = np.full(scan_v.shape[0], -1, dtype=np.int64)
+            remap[used] = np.arange(used.size)
+            scan_v, bary, src, scan_f = scan_v[used], bary[used], src[used], remap[scan_f]
+
+    # noise along the scan normal (the stored (tri, bary) stay the noise-free foot point)
+    if options.noise_mm > 0:
+        normals = vertex_normals(scan_v, scan_f)
+        scan_v = scan_v + normals * (rng.standard_normal(scan_v.shape[0]) * options.noise_mm / ms)[:, None]
+    scan_v = np.round(scan_v, options.precision)
+    scan = Mesh(scan_v, scan_f)
+
+    raw = random_pose(rng, options.raw_scale_range, options.raw_translation_mm / ms, scale_law="uniform",
+                      translation_law="radial")
+
+    # regions: scan faces whose source triangle lies in the template region, largest piece
+    regions: dict[str, RegionTruth] = {}
+    region_meshes: dict[str, Mesh] = {}
+    for name in REGIONS:
+        sel = np.flatnonzero(prep.region_faces[name][face_src])
+        largest = largest_piece(scan_f[sel], scan_v.shape[0])
+        face_mask = np.zeros(scan_f.shape[0], dtype=bool)
+        face_mask[sel[largest]] = True
+        if not face_mask.any():
+            raise InputError(f"region {name!r} has no scan faces (holes too large, or the region mask lies "
+                             "outside the scanned face part)", subject=sid)
+        sub_mesh, used = scan.submesh(face_mask)
+        region_meshes[name] = sub_mesh
+        tri, w = _express_in_faces(template.faces, src[used], bary[used], sub_mesh.faces, face_src[face_mask])
+        regions[name] = RegionTruth(used, tri, w, prep.region_vertices[name], sub_mesh.n_faces)
+
+    # ---- write: staged subject folders, then atomic renames
+    gt_final, reg_final = out_root / GROUND_TRUTH_DIR / sid, out_root / REGION_DIR / sid
+    with staged_dir(gt_final) as gt:
+        write_obj(gt / "retopo.obj", retopo, precision=options.precision)
+        write_obj(gt / "scan.obj", scan, precision=options.precision)
+        write_obj(gt / "scan_raw.obj", Mesh(raw.apply(scan_v), scan_f), precision=options.raw_precision)
+        _write_json(gt / "transform.json", {
+            "convention": "raw = s * R @ aligned + t (column vectors); aligned = R.T @ (raw - t) / s",
+            "aligned": "scan.obj", "raw": "scan_raw.obj", "units": "scan units (mm = units * mm_per_unit)",
+            "mm_per_unit": ms, "s": float(raw.scale), **raw.to_json(),
+        })
+        arrays: dict[str, np.ndarray] = {"scan_tri": src.astype(np.int64), "scan_bary": bary}
+        for name, reg in regions.items():
+            arrays[f"{name}_scan_vertices"] = reg.scan_vertices.astype(np.int64)
+            arrays[f"{name}_tri"] = reg.tri.astype(np.int64)
+            arrays[f"{name}_bary"] = reg.bary
+            arrays[f"{name}_template_vertices"] = reg.template_vertices.astype(np.int64)
+        save_npz_deterministic(gt / "regions.npz", arrays)
+        with staged_dir(reg_final) as reg_dir:  # replaced first, then the ground truth
+            for name, mesh in region_meshes.items():
+                write_obj(reg_dir / f"{name}.obj", mesh, precision=options.precision)
+            write_points_obj(out_root / KEYPOINT_DIR / f"{sid}.obj", keypoints)
+
+    return SubjectTruth(sid, ms, size_factor, retopo, keypoints, raw, regions, scan_v.shape[0], scan_f.shape[0],
+                        gt_final, params)
+
+
+def _previous_subject_ids(out_root: Path) -> set[str]:
+    """Subject ids of an earlier synthetic benchmark in ``out_root`` (from its synth.json)."""
+    try:
+        meta = json.loads((out_root / SYNTH_JSON).read_text())
+        if meta.get("format") == SYNTH_FORMAT:
+            return {str(s["id"]) for s in meta.get("subjects", [])}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return set()
+
+
+def _remove_subject(out_root: Path, sid: str) -> None:
+    for folder in (out_root / REGION_DIR / sid, out_root / GROUND_TRUTH_DIR / sid):
+        if folder.is_dir():
+            shutil.rmtree(folder)
+    (out_root / KEYPOINT_DIR / f"{sid}.obj").unlink(missing_ok=True)
+
+
+def generate_benchmark(template_mesh: Mesh, template_keypoint_def: BarycentricKeypoints, masks, out_root: str | Path,
+                       n_subjects: int, seed: int, options: SynthOptions | None = None, *,
+                       template_name: str = "template", progress: bool = False) -> list[SubjectTruth]:
+    """Write a synthetic REALY benchmark of ``n_subjects`` (ids "1".."N") under ``out_root``.
+
+    Layout (aligned frame): ``REALY_HIFI3D_keypoints/<id>.obj``, ``REALY_scan_region/<id>/<region>.obj``,
+    ``metrical_scale.txt``; ground truth in ``ground_truth/<id>/`` (``retopo.obj``, ``scan.obj``,
+    ``scan_raw.obj``, ``transform.json``, ``regions.npz``); ``synth.json`` is written last and marks a
+    complete benchmark. Every file is written atomically, subject folders are staged then renamed.
+    The same seed gives byte-identical files.
+    """
+    from tqdm import tqdm
+
+    options = options or SynthOptions()
+    if not 0.0 <= options.jitter <= MAX_JITTER:
+        raise InputError(f"jitter must be in [0, {MAX_JITTER}] (larger values can flip scan triangles), "
+                         f"got {options.jitter}")
+    if n_subjects < 1:
+        raise InputError(f"need at least one subject, got {n_subjects}")
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    (out_root / KEYPOINT_DIR).mkdir(exist_ok=True)
+    (out_root / REGION_DIR).mkdir(exist_ok=True)
+    (out_root / GROUND_TRUTH_DIR).mkdir(exist_ok=True)
+    previous_ids = _previous_subject_ids(out_root)
+    if (out_root / SYNTH_JSON).exists():
+        (out_root / SYNTH_JSON).unlink()  # the benchmark is incomplete until this run finishes
+
+    prep = _prepare(template_mesh, template_keypoint_def, masks, options)
+    truths = []
+    for i in tqdm(range(1, n_subjects + 1), desc="synth subjects", unit="subject", disable=not progress):
+        truths.append(_make_subject(i, template_mesh, template_keypoint_def, prep, options, seed, out_root))
+
+    for sid in sorted(previous_ids - {t.subject_id for t in truths}):  # subjects of an earlier, larger run
+        _remove_subject(out_root, sid)
+
+    scales = [t.mm_per_unit for t in truths]
+    padded = scales + [scales[-1]] * max(0, MIN_METRICAL_SCALE_LINES - len(scales))
+    write_text_atomic(out_root / METRICAL_SCALE_FILE, "".join(f"{s:.18e}\n" for s in padded))
+
+    n_face_vertices = int(prep.subdivision.corner_vertices.size)
+    _write_json(out_root / SYNTH_JSON, {
+        "format": SYNTH_FORMAT,
+        "template": template_name,
+        "seed": int(seed),
+        "n_subjects": int(n_subjects),
+        "template_vertices": template_mesh.n_vertices,
+        "template_face_vertices": n_face_vertices,
+        "template_face_triangles": int(prep.face_tri.size),
+        "mm_per_unit": prep.mm_per_unit,
+        "mm_per_unit_source": ("SynthOptions.mm_per_unit (the template's known units)" if options.mm_per_unit else
+                               f"outer eye corners {OUTER_EYE_KEYPOINTS} = {OUTER_EYE_DISTANCE_MM} mm"),
+        "metrical_scale_padding_lines": len(padded) - len(scales),
+        "keypoints": len(template_keypoint_def),
+        "options": options.to_json(),
+        "subjects": [{
+            "id": t.subject_id, "mm_per_unit": t.mm_per_unit, "size_factor": t.size_factor,
+            "scan_vertices": t.n_scan_vertices, "scan_faces": t.n_scan_faces,
+            "scan_density": t.n_scan_vertices / n_face_vertices,
+            "regions": {r: {"vertices": int(reg.scan_vertices.size), "faces": reg.n_faces}
+                        for r, reg in t.regions.items()},
+            "raw_transform": t.raw_transform.to_json(),
+            "shape_parameters_mm": t.shape_parameters_mm,
+        } for t in truths],
+        "made_by": provenance(),
+    })
+    return truths
+
+
+SHAPE_FIELDS: tuple[str, ...] = ("size_factor_range", "scale_sd", "scale_limit", "global_rbf_count",
+                                 "global_rbf_sigma_mm", "global_rbf_amplitude_sd_mm", "bumps", "amplitude_limit_sd")
+
+
+def has_default_shape_model(out_root: str | Path) -> bool:
+    """Whether the benchmark under ``out_root`` was generated with this code's default shape
+    variation (its ``synth.json`` options); False when it is missing or unreadable. Benchmarks
+    that reuse a generated folder call this so an older generator's subjects are not reused."""
+    try:
+        stored = json.loads((Path(out_root) / SYNTH_JSON).read_text())["options"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    current = json.loads(json.dumps(SynthOptions().to_json()))
+    return all(stored.get(k) == current[k] for k in SHAPE_FIELDS)
+
+
+def read_subject_truth(out_root: str | Path, subject_id: str) -> dict[str, Any]:
+    """The ground truth of one subject as written by :func:`generate_benchmark` (for tests and later stages)."""
+
+    gt = Path(out_root) / GROUND_TRUTH_DIR / str(subject_id)
+    if not gt.is_dir():
+        raise InputError("no ground truth for this subject (run `realy-build synth` first)", gt, str(subject_id))
+    with np.load(gt / "regions.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    transform = json.loads((gt / "transform.json").read_text())
+    return {"retopo": read_obj(gt / "retopo.obj", str(subject_id)), "scan": read_obj(gt / "scan.obj", str(subject_id)),
+            "arrays": arrays,
+            "raw_transform": Similarity.from_json(transform),
+            "mm_per_unit": float(transform.get("mm_per_unit", transform.get("metrical_scale")))}  # old key name
