@@ -40,15 +40,7 @@ from . import provenance
 from .core.errors import InputError
 from .core.face import LEFT_EYE, RIGHT_EYE, FaceFrame, face_frame
 from .core.fileio import write_text_atomic
-from .core.geometry import (
-    PointQuery,
-    boundary_vertices,
-    connected_components,
-    grow_rings,
-    largest_piece,
-    vertex_adjacency,
-    vertex_normals,
-)
+from .core.geometry import PointQuery, boundary_vertices, grow_rings, largest_piece, vertex_adjacency, vertex_normals
 from .core.layout import CAVITIES, REGIONS
 from .core.mesh import Mesh
 
@@ -238,19 +230,6 @@ def _zbuffer_visible(vc: np.ndarray, faces: np.ndarray, normals_z: np.ndarray, p
     front = zbuf[ij[:, 0] * shape[1] + ij[:, 1]]
     slope = np.sqrt(np.clip(1 - normals_z ** 2, 0, 1)) / np.clip(np.abs(normals_z), 0.1, 1)
     return vc[:, 2] >= front - (p.visible_depth_tol + 1.5 * cell * slope)
-
-
-def _components(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Faces fully inside ``vertex_mask`` and a component label per vertex (-1 outside)."""
-    fmask = vertex_mask[faces].all(axis=1)
-    f = faces[fmask]
-    labels = np.full(n, -1, dtype=np.int64)
-    if f.size == 0:
-        return fmask, labels
-    _, lab = connected_components(f, n)
-    used = np.unique(f)
-    labels[used] = lab[used]
-    return fmask, labels
 
 
 def _largest_piece(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:

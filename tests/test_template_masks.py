@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 
 from realy_build.core.errors import InputError
-from realy_build.core.geometry import PointQuery, vertex_adjacency
+from realy_build.core.geometry import PointQuery, connected_components, vertex_adjacency
 from realy_build.core.layout import CAVITIES, REGIONS
 from realy_build.data import load_template
 from realy_build.template_masks import (
     TemplateMasks,
-    _components,
     generate_template_masks,
     load_template_masks,
     plot_template_masks,
@@ -55,6 +54,20 @@ def _template(name):
 
 
 _CACHE: dict = {}
+
+
+def _components(vertex_mask: np.ndarray, faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Faces fully inside ``vertex_mask`` and a component label per vertex (-1 outside)."""
+    fmask = vertex_mask[faces].all(axis=1)
+    f = faces[fmask]
+    labels = np.full(n, -1, dtype=np.int64)
+    if f.size == 0:
+        return fmask, labels
+    _, lab = connected_components(f, n)
+    used = np.unique(f)
+    labels[used] = lab[used]
+    return fmask, labels
+
 
 
 @pytest.fixture(params=["hifi3d", "menpo3d"])

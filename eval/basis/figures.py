@@ -63,7 +63,6 @@ def plot_variations(basis: Basis, meshes: list[tuple[str, Path]], path: Path, ke
         raise InputError("--plot render needs a renderer (the bpy wheel, through the realy-eval command)")
     if plot != "projection" and renderer is not None:
         try:
-            images = []
             for _, p in meshes:
                 mesh = read_mesh(p)
                 images.append(renderer(mesh, variation_camera(mesh.vertices, axes)))
