@@ -10,9 +10,13 @@ Standard library only: this module is imported inside Blender's own Python.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
+import os
 import sys
+import time
+from pathlib import Path
 
 _LOGGERS = ("realy_build", "realy_eval")
 
@@ -66,3 +70,162 @@ def logging_as(prog: str, quiet: bool = False, verbose: int = 0):
         _HANDLER.setFormatter(before[0])
         for name, level in before[1].items():
             logging.getLogger(name).setLevel(level)
+
+
+# ------------------------------------------------------------------ the commands' last line of defence
+
+class Terminated(BaseException):
+    """SIGTERM (or SIGHUP) arrived: unwinding runs every ``finally`` (staging folders are removed),
+    then the command exits with 128 + the signal number (143 for SIGTERM)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):  # noqa: ARG001 - a signal handler's signature
+    raise Terminated(signum)
+
+
+def handle_termination() -> None:
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` in this (main) thread."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            signal.signal(sig, _raise_terminated)
+
+
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """For a worker process: default signal handling, and exit when the parent process dies, also
+    when it was killed with SIGKILL (Linux: the kernel sends SIGTERM, ``PR_SET_PDEATHSIG``; elsewhere
+    a thread notices the new parent within a second)."""
+    import signal
+    import threading
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
+    parent = parent_pid if parent_pid is not None else os.getppid()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(143)
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(143)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+_CONTEXT: list[tuple[str | None, str | None]] = []
+
+
+@contextlib.contextmanager
+def working_on(subject=None, path=None):
+    """Say which subject and file the block works on, for the one-line message of an unexpected
+    error (see :func:`run_command`)."""
+    _CONTEXT.append((None if subject is None else str(subject), None if path is None else str(path)))
+    try:
+        yield
+    except BaseException as exc:
+        if getattr(exc, "realy_context", None) is None:
+            with contextlib.suppress(AttributeError, TypeError):
+                exc.realy_context = _context_text()  # where it happened, for run_command's line
+        raise
+    finally:
+        _CONTEXT.pop()
+
+
+def _context_text() -> str:
+    subject = next((s for s, _ in reversed(_CONTEXT) if s is not None), None)
+    path = next((p for _, p in reversed(_CONTEXT) if p is not None), None)
+    parts = ([f"subject {subject}"] if subject else []) + ([path] if path else [])
+    return ": ".join(parts) + (": " if parts else "")
+
+
+def log_dir() -> Path:
+    """Where commands write the traceback of an unexpected error: ``$REALY_LOG_DIR``, else
+    ``logs/`` in the suite's cache (``$REALY_CACHE`` or ``~/.cache/realy-suite``), else the
+    temporary folder."""
+    env = os.environ.get("REALY_LOG_DIR")
+    if env:
+        return Path(env)
+    cache = os.environ.get("REALY_CACHE")
+    return (Path(cache) if cache else Path.home() / ".cache" / "realy-suite") / "logs"
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error: ``PROG: error: MESSAGE (see PROG --help)``, exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+def write_crash_log(prog: str, exc: BaseException) -> Path | None:
+    """Write ``exc``'s traceback (with the command line and context) to a new file in
+    :func:`log_dir` (or the temporary folder); returns its path, or None when none can be written."""
+    import tempfile
+    import traceback
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    text = (f"{prog} {' '.join(sys.argv[1:])}\n{time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()}\n"
+            f"context: {getattr(exc, 'realy_context', None) or _context_text() or '-'}\n\n" + "".join(traceback.format_exception(exc)))
+    for folder in (log_dir(), Path(tempfile.gettempdir())):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"{prog.replace(' ', '-')}-{stamp}-{os.getpid()}.log"
+            path.write_text(text, encoding="utf-8")
+            return path
+        except OSError:
+            continue
+    return None
+
+
+def run_command(prog: str, body, input_error_code: int = 2) -> int:
+    """Run a command's ``body() -> exit code`` behind the last line of defence: a
+    :class:`~realy_build.core.errors.UsageError` is one line and exit 2; an ``InputError`` one line
+    and ``input_error_code``; SIGTERM/SIGHUP unwind (outputs staged so far are removed) and exit
+    128 + signal; Ctrl-C exits 130; any other exception becomes one line naming the subject and file
+    being worked on and the log file that holds the traceback, exit 1. No traceback reaches the user."""
+    from .errors import InputError, UsageError
+
+    handle_termination()
+    try:
+        return int(body())
+    except UsageError as exc:
+        print(f"{prog}: error: {exc.line()}", file=sys.stderr)
+        return 2
+    except InputError as exc:
+        print(f"{prog}: error: {exc.line()}", file=sys.stderr)
+        return input_error_code
+    except Terminated as exc:
+        print(f"{prog}: stopped by signal {exc.signum}; nothing half-written was kept", file=sys.stderr)
+        return 128 + exc.signum
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; nothing half-written was kept", file=sys.stderr)
+        return 130
+    except SystemExit:
+        raise
+    except BrokenPipeError:
+        return 1
+    except Exception as exc:  # the last line of defence
+        where = getattr(exc, "realy_context", None) or _context_text()
+        log = write_crash_log(prog, exc)
+        what = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+        print(f"{prog}: error: {where}unexpected failure ({what})"
+              + (f"; the traceback is in {log}" if log else ""), file=sys.stderr)
+        return 1
+    finally:
+        _CONTEXT.clear()

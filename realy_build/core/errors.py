@@ -35,3 +35,8 @@ class InputError(SubjectError, ValueError):
     def with_subject(self, subject: str) -> InputError:
         """The same error with the subject filled in (keeps an existing one)."""
         return InputError(self.problem, self.path, self.subject if self.subject is not None else subject)
+
+
+class UsageError(InputError):
+    """An argument that cannot be used (a flag's value, an output path, a missing input folder):
+    the command stops before any work, with exit code 2."""

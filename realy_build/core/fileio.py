@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, UsageError
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -27,12 +28,68 @@ def format_rows(fmt: str, arr: np.ndarray) -> str:
     return ((fmt + "\n") * arr.shape[0]) % tuple(arr.ravel().tolist())
 
 
+#: The file that marks a folder as a command's output, so that replacing it can never remove
+#: anything else: one line, the command that wrote it.
+OUTPUT_MARKER = ".realy-output"
+
+_STAGING = re.compile(r"^\.(?P<name>.+)\.(?P<tag>[A-Za-z0-9_]+)-(?P<pid>\d+)(?:\.[^/]*)?$")
+_SWEPT: set[str] = set()
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (on this machine)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_staging(folder: str | Path) -> list[Path]:
+    """Remove the staging folders and temporary files (``.NAME.TAG-PID[...]``) that processes which
+    no longer run left in ``folder`` (killed with SIGKILL, or a machine that lost power). Those of
+    live processes, this one included, are left alone. Returns what was removed."""
+    folder = Path(folder)
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        m = _STAGING.match(name)
+        if m is None or m["tag"] not in ("partial", "old", "part") and not m["tag"].endswith("partial"):
+            continue
+        pid = int(m["pid"])
+        if pid == os.getpid() or pid_alive(pid):
+            continue
+        path = folder / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                path.unlink()
+        removed.append(path)
+    return removed
+
+
+def _sweep_once(folder: Path) -> None:
+    key = os.path.abspath(folder)
+    if key not in _SWEPT:
+        _SWEPT.add(key)
+        remove_stale_staging(folder)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path):
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    _sweep_once(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.part-{os.getpid()}.", dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -48,9 +105,12 @@ def atomic_path(path: str | Path):
 def staged_outputs(out_dir: str | Path, tag: str):
     """Yield a hidden staging folder inside ``out_dir``; when the block succeeds, move everything in
     it into ``out_dir`` (replacing files and folders of the same names). The stage is always removed,
-    so a failure leaves nothing half-written."""
+    so a failure leaves nothing half-written; stale stages of dead processes are removed first."""
     out_dir = Path(out_dir)
+    if os.path.lexists(out_dir) and not out_dir.is_dir():
+        raise UsageError("the output folder exists and is a file, not a folder", out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(out_dir)
     stage = out_dir / f".{tag}.partial-{os.getpid()}"
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir()
@@ -58,25 +118,70 @@ def staged_outputs(out_dir: str | Path, tag: str):
         yield stage
         for item in sorted(stage.iterdir()):
             dest = out_dir / item.name
-            if item.is_dir() and dest.is_dir():
+            if item.is_dir() and dest.is_dir() and not dest.is_symlink():
                 shutil.rmtree(dest)
             os.replace(item, dest)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 
 
+def replaceable_problem(final: str | Path, owner: str) -> str | None:
+    """Why folder ``final`` may not be replaced by ``owner``'s output, or None when it may: it does
+    not exist, is empty, or holds the :data:`OUTPUT_MARKER` that ``owner`` wrote."""
+    final = Path(final)
+    if not os.path.lexists(final):
+        return None
+    if final.is_symlink() or not final.is_dir():
+        return "exists and is not a folder"
+    try:
+        entries = os.listdir(final)
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    if not entries:
+        return None
+    try:
+        marker = (final / OUTPUT_MARKER).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError):
+        marker = None
+    if marker == owner:
+        return None
+    if marker:
+        return f"holds the output of {marker}, not of {owner}; it is left alone"
+    return (f"exists and is not an output of {owner} (no {OUTPUT_MARKER} marker): it is left alone; "
+            "choose a new or empty folder")
+
+
+def check_replaceable(final: str | Path, owner: str, flag: str = "--out") -> None:
+    """A :class:`UsageError` when :func:`replaceable_problem` finds one."""
+    problem = replaceable_problem(final, owner)
+    if problem is not None:
+        raise UsageError(f"{flag} {problem}", final)
+
+
 @contextlib.contextmanager
-def staged_dir(final: str | Path, tag: str = "partial"):
+def staged_dir(final: str | Path, tag: str = "partial", owner: str | None = None):
     """Yield a hidden staging folder beside ``final``; when the block succeeds, it takes the place of
     ``final`` (an older ``final`` is moved aside first, then removed). The staging folder is always
-    removed, so a failure leaves ``final`` as it was and nothing half-written."""
+    removed, so a failure leaves ``final`` as it was and nothing half-written.
+
+    ``owner`` (a command name) marks the folder as that command's output (:data:`OUTPUT_MARKER`)
+    and refuses to replace a non-empty ``final`` that it did not mark; an existing file in the way
+    is always refused. Stale staging folders of dead processes beside ``final`` are removed first."""
     final = Path(final)
+    if os.path.lexists(final) and (final.is_symlink() or not final.is_dir()):
+        raise UsageError("the output folder exists and is not a folder", final)
+    if owner is not None:
+        check_replaceable(final, owner)
     final.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(final.parent)
     stage = final.parent / f".{final.name}.{tag}-{os.getpid()}"
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir()
     try:
         yield stage
+        if owner is not None:
+            (stage / OUTPUT_MARKER).write_text(owner + "\n", encoding="utf-8")
+            check_replaceable(final, owner)  # again: another process may have put something there
         if final.exists():
             old = final.parent / f".{final.name}.old-{os.getpid()}"
             shutil.rmtree(old, ignore_errors=True)
