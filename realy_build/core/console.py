@@ -173,6 +173,12 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
+def _say(line: str) -> None:
+    """One line on standard error (the commands' messages to the user)."""
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
 def write_crash_log(prog: str, exc: BaseException) -> Path | None:
     """Write ``exc``'s traceback (with the command line and context) to a new file in
     :func:`log_dir` (or the temporary folder); returns its path, or None when none can be written."""
@@ -180,8 +186,9 @@ def write_crash_log(prog: str, exc: BaseException) -> Path | None:
     import traceback
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
+    where = getattr(exc, "realy_context", None) or _context_text() or "-"
     text = (f"{prog} {' '.join(sys.argv[1:])}\n{time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()}\n"
-            f"context: {getattr(exc, 'realy_context', None) or _context_text() or '-'}\n\n" + "".join(traceback.format_exception(exc)))
+            f"context: {where}\n\n" + "".join(traceback.format_exception(exc)))
     for folder in (log_dir(), Path(tempfile.gettempdir())):
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -205,16 +212,16 @@ def run_command(prog: str, body, input_error_code: int = 2) -> int:
     try:
         return int(body())
     except UsageError as exc:
-        print(f"{prog}: error: {exc.line()}", file=sys.stderr)
+        _say(f"{prog}: error: {exc.line()}")
         return 2
     except InputError as exc:
-        print(f"{prog}: error: {exc.line()}", file=sys.stderr)
+        _say(f"{prog}: error: {exc.line()}")
         return input_error_code
     except Terminated as exc:
-        print(f"{prog}: stopped by signal {exc.signum}; nothing half-written was kept", file=sys.stderr)
+        _say(f"{prog}: stopped by signal {exc.signum}; nothing half-written was kept")
         return 128 + exc.signum
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted; nothing half-written was kept", file=sys.stderr)
+        _say(f"{prog}: interrupted; nothing half-written was kept")
         return 130
     except SystemExit:
         raise
@@ -224,8 +231,8 @@ def run_command(prog: str, body, input_error_code: int = 2) -> int:
         where = getattr(exc, "realy_context", None) or _context_text()
         log = write_crash_log(prog, exc)
         what = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
-        print(f"{prog}: error: {where}unexpected failure ({what})"
-              + (f"; the traceback is in {log}" if log else ""), file=sys.stderr)
+        _say(f"{prog}: error: {where}unexpected failure ({what})"
+              + (f"; the traceback is in {log}" if log else ""))
         return 1
     finally:
         _CONTEXT.clear()

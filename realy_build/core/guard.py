@@ -219,13 +219,12 @@ def _nearest_existing(path: Path, flag: str) -> Path:
 
 
 def _inputs_inside(out: Path, inputs: Iterable[str | Path | None]) -> Path | None:
-    for item in inputs:
-        if item is None:
-            continue
-        p = _resolved(item)
-        if p == out or out in p.parents:
-            return p
-    return None
+    """The input that ``out`` equals (first) or contains, if any."""
+    outs = {out, Path(os.path.realpath(out))}  # as written and with symbolic links followed
+    paths = [q for item in inputs if item is not None
+             for q in dict.fromkeys((_resolved(item), Path(os.path.realpath(_resolved(item)))))]
+    return (next((p for p in paths if p in outs), None)
+            or next((p for p in paths if any(o in p.parents for o in outs)), None))
 
 
 def check_output_dir(out: str | Path, flag: str = "--out", inputs: Iterable[str | Path | None] = (),

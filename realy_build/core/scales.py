@@ -73,7 +73,10 @@ def parse_scales(data: bytes, path: str | Path) -> MetricalScales:
         lines.pop()
     if not lines:
         raise InputError("metrical scale file is empty", path)
-    return MetricalScales(path, tuple(_parse_line(line) for line in lines))
+    values = tuple(_parse_line(line) for line in lines)
+    if not any(isinstance(v, float) for v in values):  # the whole file is unusable: say so once
+        raise InputError(f"no line holds a metrical scale: line 1 {values[0]}", path)
+    return MetricalScales(path, values)
 
 
 def read_scales(path: str | Path) -> MetricalScales:
