@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._machine import machine_info  # noqa: E402
 from realy_build.core.obj import read_obj, write_obj  # noqa: E402
+from realy_build.core.scales import read_scales  # noqa: E402
 from realy_build.core.transforms import Similarity, random_rotation  # noqa: E402
 from realy_build.synth import has_default_shape_model  # noqa: E402
 from realy_eval.pipeline import BASELINE, FAST, evaluate_subject, load_ground_truth, load_topology  # noqa: E402
@@ -63,7 +64,7 @@ def build_inputs(work: Path, realy_data: Path, n: int, density: int, seed: int) 
 def time_subject(bench: Path, pred_dir: Path, sid: int, topology, backend) -> dict:
     protocol = PROTOCOLS["realy"]
     t0 = time.perf_counter()
-    scales = np.loadtxt(bench / "metrical_scale.txt", ndmin=1)
+    scales = read_scales(bench / "metrical_scale.txt")
     pred = read_obj(pred_dir / f"{sid}.obj")
     gt = load_ground_truth(sid, bench / "REALY_HIFI3D_keypoints", bench / "REALY_scan_region", scales, protocol)
     res = evaluate_subject(pred.vertices, topology, gt, protocol, backend=backend)

@@ -11,12 +11,16 @@
 
 from __future__ import annotations
 
+import numbers
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from realy_build.core import guard
+from realy_build.core.console import working_on
 from realy_build.core.errors import InputError
 from realy_build.core.geometry import (
     SurfaceQuery,
@@ -29,6 +33,7 @@ from realy_build.core.keypoints import N_IBUG, N_REALY, BarycentricKeypoints, re
 from realy_build.core.mesh import Mesh
 from realy_build.core.nicp import PointTarget, SurfaceTarget, nicp
 from realy_build.core.obj import read_obj, read_vertex_rows
+from realy_build.core.scales import MetricalScales
 from realy_build.core.sparse_solve import ReusingSolver, SpsolveSolver
 from realy_build.core.transforms import Similarity, realy_similarity, umeyama
 
@@ -52,19 +57,43 @@ class Topology:
 
 
 def resolve_topology_paths(name_or_path: str, template_dir: str | Path = "./data") -> tuple[Path, Path]:
-    """``HIFI3D`` -> ``<template_dir>/HIFI3D.obj`` + ``.txt``; a path to an OBJ -> it and the TXT beside it."""
+    """``HIFI3D`` -> ``<template_dir>/HIFI3D.obj`` + ``.txt``; a path to an OBJ -> it and the TXT beside it.
+
+    Both must be regular files (a folder, a FIFO or a broken link is named as such); nothing is read."""
     p = Path(name_or_path)
     if p.suffix.lower() == ".obj":
         obj = p
     else:
         obj = Path(template_dir) / f"{name_or_path}.obj"
     txt = obj.with_suffix(".txt")
-    if not obj.is_file():
+    if not os.path.lexists(obj):
         raise InputError(f"unknown topology {name_or_path!r}: no {obj.name} in {obj.parent} "
                          "(give --template_dir, or a path to the topology's OBJ with its .txt beside it)", obj)
-    if not txt.is_file():
+    guard.check_input_file(obj, f"the mesh of topology {name_or_path!r}")
+    if not os.path.lexists(txt):
         raise InputError(f"topology {name_or_path!r} has no keypoint file {txt.name} beside its OBJ", txt)
+    guard.check_input_file(txt, f"the keypoint file of topology {name_or_path!r}")
     return obj, txt
+
+
+def read_template_mask(path: str | Path, n_vertices: int) -> np.ndarray:
+    """REALY's ``--template_mask``: one 0 or 1 per template vertex (comma or white-space separated)."""
+    data = guard.read_input_bytes(path, "template mask")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"template mask is not text (byte {exc.start} is not UTF-8)", path) from None
+    try:
+        values = np.array(text.replace(",", " ").split(), dtype=np.float64)
+    except ValueError as exc:
+        raise InputError(f"cannot parse the template mask as 0/1 values ({exc})", path) from None
+    if values.size != n_vertices:
+        raise InputError(f"template mask has {values.size} values but the topology has {n_vertices} vertices", path)
+    bad = ~np.isin(values, (0.0, 1.0))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(f"template mask value {k + 1} is {values[k]:g}; every value must be 0 or 1", path)
+    return values.astype(np.int64)
 
 
 def load_topology(name_or_path: str, template_dir: str | Path = "./data",
@@ -77,17 +106,10 @@ def load_topology(name_or_path: str, template_dir: str | Path = "./data",
         raise InputError(f"wrong keypoint count: {len(kp)} (expected 68 or 85)", txt)
     mask_faces = None
     if template_mask is not None:
-        if not Path(template_mask).is_file():
-            raise InputError("template mask file not found", template_mask)
-        try:
-            text = Path(template_mask).read_text().replace(",", " ").split()
-            vmask = np.array(text, dtype=np.float64).astype(np.int64)
-        except ValueError as exc:
-            raise InputError(f"cannot parse the template mask as 0/1 values ({exc})", template_mask) from None
-        if vmask.size != mesh.n_vertices:
-            raise InputError(f"template mask has {vmask.size} values but the topology has {mesh.n_vertices} vertices",
-                             template_mask)
+        vmask = read_template_mask(template_mask, mesh.n_vertices)
         mask_faces = (vmask[mesh.faces] == 1).all(axis=1)
+        if not mask_faces.any():
+            raise InputError("template mask keeps no triangle (no face has all three vertices 1)", template_mask)
     return Topology(name=Path(name_or_path).stem if obj == Path(name_or_path) else str(name_or_path),
                     mesh=mesh, keypoints=kp, mask_faces=mask_faces)
 
@@ -122,21 +144,38 @@ def _prepare_region(mesh: Mesh, protocol: Protocol, path, subject) -> Mesh:
     return Mesh(v, f, path=str(path))
 
 
-def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: str | Path,
-                      mm_per_unit: np.ndarray, protocol: Protocol, subject: str | None = None,
-                      scale_path: str | Path | None = None) -> GroundTruth:
-    subject = subject or str(subject_id)
-    if not 1 <= subject_id <= len(mm_per_unit):
-        raise InputError(f"no metrical scale for subject {subject_id} (the file has {len(mm_per_unit)} values)",
-                         scale_path, subject)
-    scale = float(mm_per_unit[subject_id - 1])
+def subject_scale(mm_per_unit, subject_id: int, subject: str | None = None,
+                  scale_path: str | Path | None = None) -> float:
+    """A subject's mm per scan unit from ``mm_per_unit``: the benchmark's
+    :class:`~realy_build.core.scales.MetricalScales` (line ``subject_id``), the subject's own number,
+    or a sequence of per-subject numbers (index ``subject_id - 1``); a one-line error otherwise."""
+    if isinstance(mm_per_unit, MetricalScales):
+        return mm_per_unit.of(subject_id, subject)
+    if isinstance(mm_per_unit, numbers.Real) and not isinstance(mm_per_unit, bool):
+        scale = float(mm_per_unit)
+    else:
+        values = np.asarray(mm_per_unit, dtype=np.float64).reshape(-1)
+        if not 1 <= subject_id <= values.size:
+            raise InputError(f"no metrical scale for subject {subject_id} (the file has {values.size} values)",
+                             scale_path, subject)
+        scale = float(values[subject_id - 1])
     if not np.isfinite(scale) or scale <= 0:
         raise InputError(f"metrical scale of subject {subject_id} is {scale} (must be a positive number of mm "
                          "per scan unit)", scale_path, subject)
+    return scale
+
+
+def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: str | Path,
+                      mm_per_unit, protocol: Protocol, subject: str | None = None,
+                      scale_path: str | Path | None = None) -> GroundTruth:
+    """Subject ``subject_id``'s keypoints, scan regions and metrical scale (``mm_per_unit``: see
+    :func:`subject_scale`). Every problem is an :class:`InputError` naming the subject and the file."""
+    subject = subject or str(subject_id)
+    scale = subject_scale(mm_per_unit, subject_id, subject, scale_path)
     kp_path = Path(keypoints_root) / f"{subject_id}.obj"
-    if not kp_path.is_file():
-        raise InputError("ground-truth keypoints not found", kp_path, subject)
-    gt = read_obj_points(kp_path, subject)
+    guard.check_input_file(kp_path, "ground-truth keypoints", subject)
+    with working_on(subject, kp_path):
+        gt = read_obj_points(kp_path, subject)
     if gt.shape[0] not in (N_REALY, N_IBUG):
         raise InputError(f"wrong keypoint count: {gt.shape[0]} (expected {N_REALY}, or {N_IBUG} for a "
                          "68-keypoint benchmark)", kp_path, subject)
@@ -145,8 +184,10 @@ def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: 
     regions = {}
     for name in REGIONS:
         p = Path(region_root) / str(subject_id) / f"{name}.obj"
-        mesh = read_obj(p, subject, allow_degenerate=False)
-        regions[name] = _prepare_region(mesh, protocol, p, subject)
+        guard.check_input_file(p, f"scan region {name}", subject)
+        with working_on(subject, p):
+            mesh = read_obj(p, subject, allow_degenerate=False)
+            regions[name] = _prepare_region(mesh, protocol, p, subject)
     return GroundTruth(subject_id, gt, regions, scale)
 
 

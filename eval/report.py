@@ -1,7 +1,12 @@
 """Evaluation outputs: REALY_error.txt, results.json/.csv, the summary, error maps and plots.
 
 Every file is written atomically (a temporary file renamed into place), so an interrupted run
-leaves either the previous file or none, never half of one.
+leaves either the previous file or none, never half of one; ``realy-eval`` writes them all into a
+staging folder first and moves them into ``--save`` at the end.
+
+Every subject name and message is one line of printable text before it reaches a file: a control
+character in a prediction's file name (a newline, a tab) is written escaped (``\\n``, ``\\t``),
+so it can never split a line of REALY_error.txt, results.csv or summary.txt.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from realy_build import provenance
+from realy_build.core.errors import printable
 from realy_build.core.fileio import atomic_path, write_text_atomic
 from realy_build.core.mesh import Mesh
 from realy_build.core.ply import write_ply
@@ -37,6 +43,11 @@ class SubjectRecord:
     details: dict[str, dict] = field(default_factory=dict)  # per region: gICP/rICP errors, iterations
     seconds: float = 0.0
     vertex_errors_mm: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    mm_per_unit: float | None = None  # the metrical scale the subject was measured with
+
+    def __post_init__(self) -> None:  # names and messages go into line-based files: one printable line
+        self.subject = printable(self.subject)
+        self.message = printable(self.message)
 
     @property
     def all_mm(self) -> float:
@@ -48,6 +59,7 @@ class SubjectRecord:
         if self.status == "ok":
             d["errors_mm"] = {r: self.errors_mm[r] for r in REGIONS}
             d["all_mm"] = self.all_mm
+            d["mm_per_unit"] = self.mm_per_unit
             d["regions"] = self.details
         return d
 

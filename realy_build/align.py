@@ -58,6 +58,7 @@ logger = logging.getLogger(__name__)
 
 CALIBRATION_VERSION = 2
 CANDIDATE_FILL = 0.46  # the whole scan (its bounding sphere) spans this much of a candidate view
+MIN_RESOLUTION = 64  # the smallest frontal image in which the detectors find a face
 
 
 class AlignmentError(SubjectError, RuntimeError):
@@ -89,6 +90,26 @@ class AlignSettings:
     samples: int | None = None  # None: the render config's
     render_overrides: tuple[str, ...] = ()
     calibration_resolution: int = 768
+
+    def check(self) -> AlignSettings:
+        """The settings when every number is usable (type, finite, in range); else a one-line
+        :class:`~realy_build.core.errors.UsageError` naming the setting."""
+        from .core.guard import check_number
+
+        for name in ("resolution", "candidate_resolution", "calibration_resolution"):
+            check_number(getattr(self, name), name, minimum=MIN_RESOLUTION, integer=True)
+        for name in ("max_iterations", "candidate_samples", "average"):
+            check_number(getattr(self, name), name, minimum=1, integer=True)
+        check_number(self.min_iterations, "min_iterations", minimum=1, integer=True)
+        for name in ("fill", "min_inlier_fraction"):
+            check_number(getattr(self, name), name, minimum=0.0, maximum=1.0, min_open=True)
+        for name in ("focal", "tol_rotation_deg", "tol_translation_mm", "tol_scale", "outlier_k",
+                     "max_median_residual_mm", "scan_mm_per_unit"):
+            check_number(getattr(self, name), name, minimum=0.0, min_open=True)
+        check_number(self.outlier_floor_mm, "outlier_floor_mm", minimum=0.0)
+        if self.samples is not None:
+            check_number(self.samples, "samples", minimum=1, integer=True)
+        return self
 
 
 # ------------------------------------------------------------------------------- cameras (numpy)
@@ -238,18 +259,28 @@ def _template_hash(mesh: Mesh, keypoints: np.ndarray) -> str:
 def read_calibration(path: str | Path, mesh: Mesh, n_points: int) -> BarycentricKeypoints:
     """A detector-to-template mapping: JSON ``{"faces": [...], "bary": [[...]...]}`` or one vertex
     index per line."""
+    from .core.guard import read_input_bytes
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError("calibration mapping not found", path)
-    text = path.read_text(errors="replace").strip()
+    text = read_input_bytes(path, "calibration mapping").decode("utf-8", errors="replace").strip()
     try:
         if text.startswith("{"):
             d = json.loads(text)
             kdef = BarycentricKeypoints(np.asarray(d["faces"], dtype=np.int64), np.asarray(d["bary"], dtype=np.float64))
         else:
-            kdef = BarycentricKeypoints.from_vertex_indices(np.loadtxt(path, dtype=np.int64, ndmin=1), mesh.faces)
-    except (ValueError, KeyError) as exc:
-        raise InputError(f"cannot read the calibration mapping ({exc})", path) from None
+            idx = np.loadtxt(path, dtype=np.int64, ndmin=1)
+            if idx.size and (idx.min() < 0 or idx.max() >= mesh.n_vertices):
+                raise InputError(f"vertex index out of range (the template has {mesh.n_vertices} vertices)", path)
+            kdef = BarycentricKeypoints.from_vertex_indices(idx, mesh.faces)
+    except (ValueError, KeyError, TypeError, IndexError, OverflowError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot read the calibration mapping ({type(exc).__name__}: {exc})", path) from None
+    if kdef.triangles.ndim != 1 or kdef.weights.shape != (kdef.triangles.size, 2):
+        raise InputError("the mapping needs one triangle and two barycentric weights per point, got "
+                         f"{kdef.triangles.shape} triangles and {kdef.weights.shape} weights", path)
+    if not np.isfinite(kdef.weights).all():
+        raise InputError("the mapping has non-finite barycentric weights", path)
     if len(kdef) != n_points:
         raise InputError(f"the mapping has {len(kdef)} points, the detector gives {n_points}", path)
     if kdef.triangles.min() < 0 or kdef.triangles.max() >= mesh.n_faces:
@@ -405,7 +436,7 @@ def align_scan(scan: Mesh, scan_path: str | Path | None, template, settings: Ali
     instead of new ones; same results."""
     from .rendering.scene import PreviewScene
 
-    settings = settings or AlignSettings()
+    settings = (settings or AlignSettings()).check()
     subject = subject or (Path(scan_path).stem if scan_path else "scan")
     log = log or (lambda msg: None)
     t_start = time.perf_counter()
@@ -679,16 +710,17 @@ def run(scan_path: str | Path, template, out_dir: str | Path, settings: AlignSet
         calibration=None, subject: str | None = None, log=None, detector: Detector | None = None,
         session: AlignSession | None = None) -> dict:
     """Read, align and write one subject (the CLI's unit of work); ``session``: see :class:`AlignSession`."""
+    from .core.guard import check_input_file
     from .core.keypoints import read_points
 
     scan_path = Path(scan_path)
     subject = subject or scan_path.stem
-    if not scan_path.is_file():
-        raise InputError("scan not found", scan_path, subject)
+    settings.check()
+    check_input_file(scan_path, "scan", subject)
     scan = read_mesh(scan_path, subject)
     init = None
     if init_landmarks_path is not None:
-        p = Path(init_landmarks_path)
+        p = check_input_file(init_landmarks_path, "initial landmarks (--init-landmarks)", subject)
         if p.suffix.lower() == ".ljson":
             from .core.keypoints import read_ljson
 

@@ -25,6 +25,7 @@ import numpy as np
 from .core.errors import InputError
 from .core.face import mm_per_unit_from_keypoints
 from .core.geometry import SurfaceQuery
+from .core.guard import check_input_dir, check_input_file
 from .core.keypoints import BarycentricKeypoints, read_keypoint_definition, read_ljson, read_points
 from .core.mesh import Mesh, read_mesh
 from .core.obj import read_obj
@@ -232,8 +233,7 @@ def keypoints_on_surface(mesh: Mesh, points: np.ndarray) -> BarycentricKeypoints
 
 def _read_template_keypoints(mesh: Mesh, path: Path) -> tuple[np.ndarray, BarycentricKeypoints]:
     """Keypoint file of any supported kind -> positions and a barycentric definition."""
-    if not path.is_file():
-        raise InputError("keypoint file not found", path)
+    check_input_file(path, "keypoint file")
     if path.suffix.lower() == ".ljson":
         pts = read_ljson(path)
         return pts, keypoints_on_surface(mesh, pts)
@@ -264,8 +264,8 @@ def load_template(name_or_path: str | Path, realy_data: str | Path | None = None
         if realy_data is None:
             raise InputError("the hifi3d template needs REALY's public data folder (HIFI3D.obj, HIFI3D.txt): "
                              "pass realy_data=<REALY repo>/data")
-        folder = Path(realy_data)
-        mesh = read_obj(folder / "HIFI3D.obj")
+        folder = check_input_dir(realy_data, "REALY's data folder (--realy-data)", usage=False)
+        mesh = read_obj(check_input_file(folder / "HIFI3D.obj", "REALY's template mesh"))
         pts, kdef = _read_template_keypoints(mesh, folder / "HIFI3D.txt")
         return Template(mesh, pts, kdef, "hifi3d", None)
     if key == "menpo3d":
@@ -274,9 +274,9 @@ def load_template(name_or_path: str | Path, realy_data: str | Path | None = None
         pts = read_ljson(folder / "template.ljson")
         return Template(mesh, pts, keypoints_on_surface(mesh, pts), "menpo3d", MENPO3D_MM_PER_UNIT)
     path = Path(name_or_path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise InputError("template not found: expected 'hifi3d', 'menpo3d' or a path to an OBJ/PLY", path)
-    mesh = read_mesh(path)
+    mesh = read_mesh(check_input_file(path, "template mesh"))
     if keypoints is None:
         guess = [path.with_suffix(s) for s in (".txt", ".ljson", ".json")]
         keypoints = next((g for g in guess if g.is_file()), None)
@@ -286,6 +286,25 @@ def load_template(name_or_path: str | Path, realy_data: str | Path | None = None
     if pts.shape[0] < 68:
         raise InputError(f"a template needs at least 68 keypoints in iBUG order, got {pts.shape[0]}", keypoints)
     return Template(mesh, pts, kdef, path.stem, None)
+
+
+def template_input_paths(template: str | Path, template_keypoints: str | Path | None = None,
+                         realy_data: str | Path | None = None, masks_dir: str | Path | None = None) -> list[Path]:
+    """The files and folders a template argument reads (nothing is read or fetched here): an
+    output folder must not hold any of them."""
+    key = str(template).lower()
+    paths = [template_keypoints, masks_dir]
+    if key == "hifi3d":
+        if realy_data is not None:
+            paths += [Path(realy_data) / "HIFI3D.obj", Path(realy_data) / "HIFI3D.txt"]
+    elif key == "menpo3d":
+        env = os.environ.get(ENV_MENPO3D_DATA)
+        paths.append(Path(env) if env else cache_root(None) / f"menpo3d-{MENPO3D_VERSION}" / "data")
+    else:
+        mesh = Path(template)
+        paths += [mesh] + ([mesh.with_suffix(s) for s in (".txt", ".ljson", ".json")] if template_keypoints is None
+                           else [])
+    return [Path(p) for p in paths if p is not None]
 
 
 # ------------------------------------------------------------------ a template with its masks
@@ -325,6 +344,10 @@ def load_template_inputs(template: str | Path, template_keypoints: str | Path | 
                         keypoints=None if is_name else template_keypoints)
     mesh = tpl.mesh
     kdef = tpl.keypoint_def
+    if template_keypoints is not None:
+        check_input_file(template_keypoints, "template keypoints (--template-keypoints)")
+    if masks_dir is not None:
+        check_input_dir(masks_dir, "template masks folder", usage=False)
     if template_keypoints is not None and is_name:
         path = Path(template_keypoints)
         try:

@@ -10,7 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from .core.errors import InputError
+from .core import guard
+from .core.errors import InputError, UsageError
 
 DEMO_DESCRIPTION = """\
 The main job on a built-in default: build a small synthetic REALY benchmark, make predictions
@@ -41,18 +42,36 @@ Written under OUT:
 
 #: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
 DEMO_MM_PER_UNIT = 9.71
+#: exit codes of a step that was stopped (Ctrl-C, SIGTERM): the demo stops too
+STOPPED = (130, 143)
+
+
+#: the most evaluation workers the demo starts
+MAX_WORKERS = 256
+
+
+def _path(text: str) -> Path:
+    if text == "" or "\0" in text:
+        raise argparse.ArgumentTypeError("is empty (an unset shell variable?); give a path" if text == "" else
+                                         "contains a NUL byte")
+    return Path(text)
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: %(default)s)")
-    p.add_argument("--realy-data", type=Path, metavar="DIR", default=None,
+    from .synth.options import MAX_DENSITY, MAX_SUBJECTS
+
+    p.add_argument("--out", type=_path, default=Path("out/demo"), help="output folder (default: %(default)s)")
+    p.add_argument("--realy-data", type=_path, metavar="DIR", default=None,
                    help="REALY's public data/ folder: use the HIFI3D template (default: $REALY_DATA, else menpo3d)")
-    p.add_argument("-n", "--subjects", type=int, default=3, metavar="N", help="subjects (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    p.add_argument("--density", type=int, default=None, metavar="D",
-                   help="scan density: each template edge split into D (default: 2 for HIFI3D, 1 for the "
-                        "denser menpo3d template)")
-    p.add_argument("--workers", type=int, default=2, help="subjects evaluated in parallel (default: %(default)s)")
+    p.add_argument("-n", "--subjects", type=guard.number_type(integer=True, minimum=1, maximum=MAX_SUBJECTS), default=3,
+                   metavar="N", help="subjects (default: %(default)s)")
+    p.add_argument("--seed", type=guard.number_type(integer=True, minimum=0), default=0,
+                   help="random seed, 0 or more (default: %(default)s)")
+    p.add_argument("--density", type=guard.number_type(integer=True, minimum=1, maximum=MAX_DENSITY), default=None,
+                   metavar="D", help="scan density: each template edge split into D (default: 2 for HIFI3D, 1 for the "
+                                     "denser menpo3d template)")
+    p.add_argument("--workers", type=guard.number_type(integer=True, minimum=1, maximum=MAX_WORKERS), default=2,
+                   help="subjects evaluated in parallel (default: %(default)s)")
     p.add_argument("--render-config", default="realy", metavar="PRESET",
                    help="render preset or TOML for the sample scan's views (default: %(default)s)")
     p.add_argument("--render-set", action="append", default=[], metavar="KEY=VALUE",
@@ -197,27 +216,34 @@ def run_demo(args: argparse.Namespace) -> int:
 
     from realy_eval.cli import main as eval_main
 
-    from .data import load_template_inputs
-    from .synth import SynthOptions, generate_benchmark, make_sample_predictions
+    from .data import load_template_inputs, template_input_paths
+    from .synth import SynthOptions, check_benchmark_root, generate_benchmark, make_sample_predictions
     from .template_masks import plot_template_masks, save_template_masks
 
     t0 = time.perf_counter()
     realy_data = args.realy_data or (Path(os.environ["REALY_DATA"]) if os.environ.get("REALY_DATA") else None)
     template = "hifi3d" if realy_data is not None else "menpo3d"
+    out = Path(os.path.abspath(args.out))
+    if out == out.parent:
+        raise UsageError("--out is the root of the file system; choose a folder of its own", args.out)
+    guard.check_output_dir(args.out, "--out", inputs=template_input_paths(template, None, realy_data, None))
+    bench = out / "benchmark"
+    check_benchmark_root(bench, "--out's benchmark/")
     print(f"demo: template {template}" + (f" from {realy_data}" if realy_data else " (menpo3d 0.8.6 data, cached)"))
     inputs = load_template_inputs(template, None, realy_data, None)
     mesh = inputs.mesh
     if inputs.known_mm_per_unit is not None:  # menpo3d: micrometres -> REALY's normalised units
         mesh = mesh.copy(mesh.vertices * (inputs.known_mm_per_unit / DEMO_MM_PER_UNIT))
-    out = Path(args.out)
-    bench = out / "benchmark"
-    save_template_masks(inputs.masks, bench / "template_masks")
-    plot_template_masks(mesh, inputs.masks, bench / "template_masks.png",
-                        inputs.keypoint_def.evaluate(mesh.vertices, mesh.faces))
     density = args.density or (2 if template == "hifi3d" else 1)
     options = SynthOptions(density=density, mm_per_unit=DEMO_MM_PER_UNIT if inputs.known_mm_per_unit else None)
+
+    def masks_files(stage: Path, truths) -> None:
+        save_template_masks(inputs.masks, stage / "template_masks")
+        plot_template_masks(mesh, inputs.masks, stage / "template_masks.png",
+                            inputs.keypoint_def.evaluate(mesh.vertices, mesh.faces))
+
     truths = generate_benchmark(mesh, inputs.keypoint_def, inputs.masks, bench, args.subjects, args.seed, options,
-                                template_name=inputs.name, progress=not args.quiet)
+                                template_name=inputs.name, progress=not args.quiet, extra_outputs=masks_files)
     name = "HIFI3D" if template == "hifi3d" else "menpo3d_template"
     if template == "hifi3d":
         topo_obj = realy_data / "HIFI3D.obj"
@@ -234,8 +260,12 @@ def run_demo(args: argparse.Namespace) -> int:
                      "--template_topology", str(topo_obj), "--scale_path", str(bench / "metrical_scale.txt"),
                      "--save", str(out / f"eval_{kind}"), "--workers", str(args.workers)]
         codes[kind] = eval_main(eval_args + (["--quiet"] if args.quiet else []))
+        if codes[kind] in STOPPED:
+            return codes[kind]
     if not args.no_render:
         codes["render"] = _render_sample(args, out / "render" / "james")
+        if codes["render"] in STOPPED:
+            return codes["render"]
     aligned = None
     if not args.no_align:
         aligned = _align_sample(args, out)

@@ -15,12 +15,15 @@ function below:
 
 A region face of S_L is a template face whose three vertices are in the region's vertex set (the
 masks' convention). Keypoints go to S_H by closest point. :func:`write_subject` writes the
-official REALY layout for one subject.
+official REALY layout for one subject; it replaces a subject's files only when an earlier run of
+this stage wrote them (:data:`MASKS_OWNER`, a hidden marker file in the subject's region folder,
+which REALY's evaluation never reads: it opens the region files by name).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,9 +31,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import provenance
-from .core.errors import InputError
-from .core.fileio import staged_dir, write_text_atomic
+from .core.errors import InputError, UsageError
+from .core.fileio import OUTPUT_MARKER, replaceable_problem, staged_dir, write_text_atomic
 from .core.geometry import SurfaceQuery, largest_piece
+from .core.guard import check_id
 from .core.layout import KEYPOINT_DIR, REGION_DIR, REGIONS
 from .core.mesh import Mesh
 from .core.obj import write_obj, write_points_obj
@@ -38,6 +42,12 @@ from .core.obj import write_obj, write_points_obj
 NOSE_TIP, NOSE_BRIDGE, NOSE_BOTTOM, OUTER_EYES = 30, 27, 33, (36, 45)  # iBUG-68
 DISK_FACTOR = 0.7
 BOX_MARGIN = 0.1  # step 2's bounding box: step 1's box grown by this fraction of its size
+
+#: The command whose earlier output a subject's layout files may replace (the region folder's marker).
+MASKS_OWNER = "realy-build masks"
+#: Bytes a subject id must leave free in a file name: ``.<id>.obj.part-<pid>.<random>`` (the
+#: keypoint file's temporary name) is the longest name made from it.
+SUBJECT_NAME_RESERVE = 30
 
 
 def _face_neighbours(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
@@ -130,6 +140,12 @@ def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subj
                          retopo.path, subject)
     if retopo_keypoints.shape[0] < 68:
         raise InputError("the region disk needs iBUG-68 keypoints on S_L", retopo.path, subject)
+    if scan.n_vertices < 3 or scan.n_faces == 0:
+        raise InputError(f"the scan has {scan.n_vertices} vertices and {scan.n_faces} faces: no surface to cut "
+                         "regions from", scan.path, subject)
+    for mesh, what in ((scan, "the scan"), (retopo, "S_L")):
+        if not np.isfinite(mesh.vertices).all():
+            raise InputError(f"{what} has non-finite vertex coordinates", mesh.path, subject)
     scan_query = SurfaceQuery(scan.vertices, scan.faces)
     on_retopo = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
     nearest = on_retopo.faces
@@ -154,12 +170,41 @@ def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subj
     return Transfer(faces, verts, keypoints, steps)
 
 
+def _paths(root: Path, subject: str) -> tuple[Path, Path]:
+    return Path(root) / REGION_DIR / subject, Path(root) / KEYPOINT_DIR / f"{subject}.obj"
+
+
+def check_subject_outputs(root: str | Path, subject: str) -> None:
+    """Before any work: a :class:`UsageError` when writing ``subject``'s layout under ``root`` would
+    replace something this stage did not write (a region folder without its marker, a keypoint
+    file beside no marked region folder: a real benchmark's subject), when the layout's folders
+    are files, or when ``subject`` is not a plain name."""
+    check_id(subject, "the subject id", reserve=SUBJECT_NAME_RESERVE)
+    region, keypoints = _paths(root, subject)
+    for folder in (region.parent, keypoints.parent):
+        if os.path.lexists(folder) and not folder.is_dir():
+            raise UsageError("exists and is not a folder, where the REALY layout has one", folder)
+    problem = replaceable_problem(region, MASKS_OWNER)
+    if problem is not None:
+        raise UsageError(f"subject {subject}'s region folder {problem}", region)
+    ours = os.path.lexists(region / OUTPUT_MARKER)
+    if os.path.lexists(keypoints) and (keypoints.is_symlink() or not keypoints.is_file()):
+        raise UsageError("exists and is not a regular file, where the subject's keypoints go", keypoints)
+    if os.path.lexists(keypoints) and not ours:
+        raise UsageError(f"subject {subject}'s keypoint file exists and is not an output of {MASKS_OWNER} (no "
+                         f"marked {REGION_DIR}/{subject}/ beside it): it is left alone; choose a new root or "
+                         "another subject id", keypoints)
+
+
 def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precision: int = 8) -> dict:
     """The REALY layout for one subject: ``REALY_HIFI3D_keypoints/<id>.obj``,
     ``REALY_scan_region/<id>/<region>.obj`` and, beside them, ``<region>_vertices.txt`` and
     ``<region>_faces.txt`` (0-based indices into the scan). The region folder is written in a
-    staging folder and renamed."""
-    with staged_dir(Path(root) / REGION_DIR / subject) as stage:
+    staging folder and renamed, then the keypoint file is written atomically; both replace only an
+    earlier output of this stage (:func:`check_subject_outputs`)."""
+    check_subject_outputs(root, subject)
+    region, keypoints = _paths(root, subject)
+    with staged_dir(region, owner=MASKS_OWNER) as stage:
         for name in REGIONS:
             mesh, _ = scan.submesh(result.region_faces[name])
             write_obj(stage / f"{name}.obj", mesh, precision=precision)
@@ -169,5 +214,5 @@ def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precis
         write_text_atomic(stage / "transfer.json", json.dumps({"subject": subject, "steps": result.steps,
                                                                "index_base": 0, "made_by": provenance()},
                                                               indent=1) + "\n")
-    write_points_obj(Path(root) / KEYPOINT_DIR / f"{subject}.obj", result.keypoints)
+    write_points_obj(keypoints, result.keypoints)  # after the marked region folder: a rerun may replace it
     return result.steps

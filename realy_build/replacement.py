@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from realy_build.core.geometry import SurfaceQuery
 from realy_build.core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR
+from realy_build.core.scales import MetricalScales, read_scales
 from realy_eval.pipeline import Topology, evaluate_subject, load_ground_truth
 from realy_eval.protocol import REGIONS, Protocol
 
@@ -52,14 +53,14 @@ def _true_points(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary:
 def evaluate_replacement(prediction_vertices: np.ndarray, retopo_vertices: np.ndarray, topology: Topology,
                          region_vertices: dict[str, np.ndarray], region_truth: dict[str, dict[str, np.ndarray]],
                          bench_root: Path, subject_id: int, protocol: Protocol, replaced: str,
-                         scales: np.ndarray) -> ReplacementRow:
+                         scales: MetricalScales) -> ReplacementRow:
     """Evaluate one region-swapped prediction and measure alignment and correspondence errors.
 
     ``region_vertices[r]``: template vertex indices of region r; ``region_truth[r]``: the scan
     region's vertices as written (``points``) with their S_L triangle (``tri``) and weights (``bary``).
     """
     gt = load_ground_truth(subject_id, bench_root / KEYPOINT_DIR, bench_root / REGION_DIR,
-                           scales, protocol)
+                           scales, protocol, scale_path=scales.path)
     res = evaluate_subject(prediction_vertices, topology, gt, protocol)
     faces = topology.mesh.faces
     errors = {m: {} for m in METHODS}
@@ -125,7 +126,7 @@ def run_experiment(bench_root: str | Path, topology: Topology, masks, protocol: 
     from realy_build.synth import make_region_swap_prediction, read_subject_truth
 
     bench_root = Path(bench_root)
-    scales = np.loadtxt(bench_root / METRICAL_SCALE_FILE, ndmin=1)
+    scales = read_scales(bench_root / METRICAL_SCALE_FILE)  # line-indexed: line k is subject k
     if subjects is None:
         subjects = sorted((p.name for p in (bench_root / GROUND_TRUTH_DIR).iterdir() if p.is_dir()), key=int)
     truths = {s: read_subject_truth(bench_root, s) for s in subjects}

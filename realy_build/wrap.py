@@ -66,6 +66,14 @@ WRAP_STAGES: tuple[NicpStage, ...] = tuple(
 
 log = logging.getLogger(__name__)
 
+#: The smallest scan a wrap takes: a face scan has tens of thousands of vertices, and the fitted
+#: facial region needs scan points all over it.
+MIN_SCAN_VERTICES = 100
+MIN_SCAN_FACES = 100
+#: How many scan landmarks must lie near the scan (within the correspondence distance): fewer means
+#: the scan and its landmarks are not in one frame, or ``mm_per_unit`` is wrong.
+MIN_LANDMARKS = 7
+
 
 @dataclass(frozen=True)
 class WrapOptions:
@@ -87,6 +95,23 @@ class WrapOptions:
     prewarp_smoothing: float = 3e-3
     denoise_landmarks: bool = True
     landmark_projection_mm: float = 3.0
+
+    def check(self) -> WrapOptions:
+        """The options when every number is usable (type, finite, in range); else a one-line
+        :class:`~realy_build.core.errors.UsageError` naming the option."""
+        from .core.guard import check_number
+
+        for name in ("mm_per_unit", "reject_distance_mm", "spike_threshold", "flag_threshold_mm"):
+            check_number(getattr(self, name), name, minimum=0.0, min_open=True)
+        check_number(self.reject_normal_deg, "reject_normal_deg", minimum=0.0, maximum=180.0, min_open=True)
+        check_number(self.spike_rings, "spike_rings", minimum=0, maximum=100, integer=True)
+        check_number(self.prewarp_smoothing, "prewarp_smoothing", minimum=0.0)
+        check_number(self.landmark_projection_mm, "landmark_projection_mm", minimum=0.0)
+        if not self.stages:
+            from .core.errors import UsageError
+
+            raise UsageError("stages: the NICP schedule is empty")
+        return self
 
 
 @dataclass
@@ -119,8 +144,9 @@ def check_landmarks(scan_landmarks: np.ndarray, n_template: int, path, subject, 
     ok = np.isfinite(lm).all(axis=1)
     if (~ok).any():
         bad = np.flatnonzero(~ok)
-        if ok.sum() < 7:
-            raise InputError(f"only {int(ok.sum())} finite scan landmarks (at least 7 needed)", path, subject)
+        if ok.sum() < MIN_LANDMARKS:
+            raise InputError(f"only {int(ok.sum())} finite scan landmarks (at least {MIN_LANDMARKS} needed)", path,
+                             subject)
         warn(f"{bad.size} scan landmark(s) missing or NaN (rows {bad.tolist()[:10]}): wrapping without them")
     return ok
 
@@ -219,10 +245,12 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     over the template's faces) is the region fitted to the scan."""
     warn = warn or (lambda msg: log.warning("subject %s: %s", subject, msg))
     t0 = time.perf_counter()
-    if not np.isfinite(scan.vertices).all():
-        raise InputError("non-finite scan vertices", scan.path, subject)
-    if scan.n_faces == 0:
-        raise InputError("the scan has no faces", scan.path, subject)
+    options.check()
+    check_scan(scan, subject)
+    facial_faces = np.asarray(facial_faces, dtype=bool)
+    if facial_faces.shape != (template.n_faces,) or not facial_faces.any():
+        raise InputError(f"the facial region must be a non-empty mask over the template's {template.n_faces} faces, "
+                         f"got {int(facial_faces.sum())} of {facial_faces.size}", None, subject)
     ok = check_landmarks(scan_landmarks, len(template_keypoints), landmarks_path, subject, warn)
     n_comp = _components(scan)
     if n_comp > 1:
@@ -240,6 +268,7 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
 
     target = _ScanTarget(sv, scan.faces)
     mm = size * options.mm_per_unit  # millimetres per normalised unit
+    _check_landmarks_near(target, lm, mm, options, landmarks_path, subject)
     landmark_info = {"given": int(ok.sum()), "projected_mean_mm": 0.0, "dropped_at_scan_edge": []}
     if options.project_landmarks:
         lm, edge, offsets = _landmarks_on_scan(target, lm, options.landmark_projection_mm / mm)
@@ -286,7 +315,14 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
                                     options.spike_rings)
     retopo = template.copy(cleaned)
+    if not np.isfinite(cleaned).all():
+        raise InputError("the wrap diverged (non-finite vertices): check the landmarks and --mm-per-unit",
+                         scan.path, subject)
     err = wrap_error(scan, retopo, facial_faces, options.mm_per_unit, max_distance_mm=options.reject_distance_mm)
+    if err["n_scan_vertices"] == 0:
+        raise InputError(f"no scan vertex lies on the wrapped facial region (within {options.reject_distance_mm:g} mm "
+                         "of it): the scan does not cover the face, or is not in the template's frame (align it "
+                         "first) or its units are wrong (--mm-per-unit)", scan.path, subject)
     lmk_err = np.linalg.norm(cleaned[lmk_vertices] - np.asarray(scan_landmarks)[ok], axis=1) * options.mm_per_unit
     report = {
         "subject": subject, **err,
@@ -303,6 +339,34 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return WrapResult(retopo, report)
+
+
+def check_scan(scan: Mesh, subject: str | None = None) -> None:
+    """A one-line :class:`InputError` for a scan that cannot be wrapped: too few vertices or
+    faces, non-finite coordinates, or no area (every triangle degenerate)."""
+    if scan.n_vertices < MIN_SCAN_VERTICES or scan.n_faces < MIN_SCAN_FACES:
+        raise InputError(f"the scan has {scan.n_vertices} vertices and {scan.n_faces} faces; a wrap needs a face scan "
+                         f"(at least {MIN_SCAN_VERTICES} vertices and {MIN_SCAN_FACES} faces)", scan.path, subject)
+    if not np.isfinite(scan.vertices).all():
+        raise InputError("non-finite scan vertices", scan.path, subject)
+    v, f = scan.vertices, scan.faces
+    area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    if not (area > 0).any():
+        raise InputError("every scan triangle is degenerate (no area)", scan.path, subject)
+
+
+def _check_landmarks_near(target: _ScanTarget, lm: np.ndarray, mm: float, options: WrapOptions, path,
+                          subject) -> None:
+    """At least :data:`MIN_LANDMARKS` of the (finite) landmarks ``lm`` within the correspondence
+    distance of the scan (``mm``: millimetres per unit of both): else they and the scan are in
+    different frames or units."""
+    d_mm = target.query.closest(lm).distances * mm
+    near = int((d_mm <= options.reject_distance_mm).sum())
+    if near < MIN_LANDMARKS:
+        raise InputError(f"only {near} of {len(lm)} scan landmarks lie within {options.reject_distance_mm:g} mm "
+                         f"of the scan (median distance {float(np.median(d_mm)):.4g} mm; at least {MIN_LANDMARKS} "
+                         "needed): are the scan and its landmarks in one frame, and is --mm-per-unit right?",
+                         path, subject)
 
 
 def _landmarks_on_scan(target: _ScanTarget, lm: np.ndarray, max_distance: float):
@@ -351,13 +415,15 @@ def _orientation_check(tv, tf, lmk_vertices, target: _ScanTarget, lm) -> bool:
 
 
 def write_wrap_outputs(result: WrapResult, out_dir: Path) -> None:
-    from .core.fileio import write_text_atomic
+    """``retopo.obj`` and ``wrap_report.json`` in ``out_dir``, written in a staging folder and moved
+    into place together (other files in ``out_dir`` are left alone)."""
+    from .core.fileio import staged_outputs, write_text_atomic
     from .core.obj import write_obj
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_obj(out_dir / "retopo.obj", result.retopo, precision=8)
-    write_text_atomic(out_dir / "wrap_report.json",
-                      json.dumps({**result.report, "made_by": provenance()}, indent=1) + "\n")
+    with staged_outputs(out_dir, "wrap") as stage:
+        write_obj(stage / "retopo.obj", result.retopo, precision=8)
+        write_text_atomic(stage / "wrap_report.json",
+                          json.dumps({**result.report, "made_by": provenance()}, indent=1) + "\n")
 
 
 def plot_wrap_heatmap(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, keypoints: np.ndarray, mm_per_unit: float,

@@ -57,7 +57,7 @@ CASES = [
     Case("7", "gtreg:7/mouth.obj", ("no faces",)),
     Case("8", "gtreg:8/nose.obj", ("no vertices",)),
     Case("9", "gtreg:9/forehead.obj", ("NaN or infinite",)),
-    Case("50", "scale:", ("no metrical scale for subject 50", f"{N_SCALES} values")),
+    Case("50", "scale:", ("no metrical scale for subject 50", f"{N_SCALES} lines")),
 ]
 
 

@@ -179,8 +179,10 @@ def test_cli_writes_npz_mat_meshes_and_plots(tmp_path):
     np.testing.assert_array_equal(mat["EVs"].ravel(), z["eigenvalues"])
     np.testing.assert_array_equal(mat["tri"], z["triangles"] + 1)
     np.testing.assert_array_equal(mat["keypoints"].ravel(), z["keypoints"] + 1)
-    meshes = sorted(p.name for p in (tmp_path / "model_meshes").iterdir())
+    meshes = sorted(p.name for p in (tmp_path / "model_meshes").iterdir() if not p.name.startswith("."))
     assert meshes[0] == "mean.obj" and len(meshes) == 1 + 2 * min(3, k)
+    # the folder says it is this command's output (a rerun may replace it; nothing else is replaced)
+    assert (tmp_path / "model_meshes" / ".realy-output").read_text() == "realy-eval basis\n"
     plus = read_obj(tmp_path / "model_meshes" / "pc1_plus3sd.obj").vertices
     np.testing.assert_allclose(plus.reshape(-1), z["mean"].reshape(-1) + 3 * z["std"][0] * z["components"][0],
                                atol=1e-5)

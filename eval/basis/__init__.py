@@ -30,7 +30,7 @@ distances in the meshes' units times ``mm_per_unit``.
 """
 
 from .figures import Renderer, plot_measures, plot_variations, variation_camera
-from .files import load_npz, save_mat, save_npz, write_all, write_variation_meshes
+from .files import OWNER, load_npz, output_path, save_mat, save_npz, write_all, write_variation_meshes
 from .measures import generalisation, measures, specificity
 from .model import Basis, Fit, build_basis, fit, generalized_procrustes, pca_from_centred
 from .stack import MESH_SUFFIXES, list_meshes, load_stack
@@ -38,4 +38,4 @@ from .stack import MESH_SUFFIXES, list_meshes, load_stack
 __all__ = ["Basis", "Fit", "build_basis", "fit", "generalized_procrustes", "pca_from_centred", "measures",
            "generalisation", "specificity", "load_stack", "list_meshes", "save_npz", "save_mat", "load_npz",
            "write_all", "write_variation_meshes", "plot_variations", "plot_measures", "variation_camera",
-           "Renderer", "MESH_SUFFIXES"]
+           "Renderer", "MESH_SUFFIXES", "OWNER", "output_path"]

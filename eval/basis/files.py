@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from realy_build import provenance
-from realy_build.core.fileio import atomic_path, staged_outputs
+from realy_build.core.fileio import OUTPUT_MARKER, atomic_path, staged_outputs
 from realy_build.core.mesh import Mesh
 from realy_build.core.obj import write_obj
 
@@ -17,6 +18,16 @@ from .figures import Renderer, plot_measures, plot_variations
 from .model import Basis
 
 log = logging.getLogger(__name__)
+
+#: who writes NAME_meshes/: its marker file says so, and only such a folder is ever replaced
+OWNER = "realy-eval basis"
+
+
+def output_path(out: str | Path) -> Path:
+    """``--out`` as the .npz it names: ``NAME.npz`` as given, any other name with ``.npz`` appended
+    (``model.v2`` -> ``model.v2.npz``)."""
+    out = Path(out)
+    return out if out.suffix == ".npz" else out.with_name(out.name + ".npz")
 
 
 def save_npz(basis: Basis, path: Path) -> None:
@@ -30,9 +41,12 @@ def save_npz(basis: Basis, path: Path) -> None:
         v = getattr(basis, name)
         if v is not None:
             arrays[name] = v
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+    # np.savez's own zip file, interrupted (SIGTERM), is closed later by the garbage collector on a
+    # closed file, with a traceback on stderr: the same .npz, written with context managers instead
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def save_mat(basis: Basis, path: Path) -> None:
@@ -84,15 +98,15 @@ def write_variation_meshes(basis: Basis, folder: Path, k: int = 3, sigmas: float
 def write_all(basis: Basis, out: Path, meas: dict | None, k_vis: int = 3, keypoint_positions=None,
               plot: str = "auto", renderer: Renderer | None = None) -> dict:
     """NAME.npz, NAME.mat, NAME_meshes/ (mean, +-3 sd), NAME_variations.png, NAME_report.json and
-    NAME_measures.png beside ``out``: written into a hidden staging folder, then moved into place."""
-    out = Path(out)
-    if out.suffix != ".npz":
-        out = out.with_suffix(".npz")
+    NAME_measures.png beside ``out``: written into a hidden staging folder (``.NAME.partial-PID``),
+    then moved into place; NAME_meshes/ carries the :data:`OUTPUT_MARKER` of :data:`OWNER`."""
+    out = output_path(out)
     name = out.stem
     with staged_outputs(out.parent, name) as stage:
         save_npz(basis, stage / f"{name}.npz")
         save_mat(basis, stage / f"{name}.mat")
         meshes = write_variation_meshes(basis, stage / f"{name}_meshes", k_vis)
+        (stage / f"{name}_meshes" / OUTPUT_MARKER).write_text(OWNER + "\n", encoding="utf-8")
         how = plot_variations(basis, meshes, stage / f"{name}_variations.png", keypoint_positions, plot, renderer)
         report = {"n_meshes": basis.n_meshes, "n_vertices": int(basis.mean.shape[0]), "components": basis.k,
                   "explained_variance": float(basis.explained_variance_ratio.sum()),
@@ -107,4 +121,7 @@ def write_all(basis: Basis, out: Path, meas: dict | None, k_vis: int = 3, keypoi
             plot_measures(meas, stage / f"{name}_measures.png")
             report["files"]["measures_png"] = f"{name}_measures.png"
         (stage / f"{name}_report.json").write_text(json.dumps(report, indent=1))
+        from realy_build.core.console import check_stop
+
+        check_stop()  # a stop that came while writing (and was swallowed): nothing is moved into place
     return report

@@ -12,6 +12,9 @@ from realy_build.core.errors import InputError
 
 log = logging.getLogger(__name__)
 
+#: meshes that differ by less than this fraction of their size (rounding in the alignment) are the same
+IDENTICAL_TOLERANCE = 1e-9
+
 
 def _batched_similarity(X: np.ndarray, ref: np.ndarray, with_scale: bool):
     """Umeyama similarities (reflection-safe) of every X[i] onto ``ref``: scale (m,), R (m, 3, 3),
@@ -136,7 +139,7 @@ def pca_from_centred(A: np.ndarray, variance: float | None = 0.999, components: 
     explained variance reaches ``variance``."""
     m, d = A.shape
     if m < 2:
-        raise ValueError("PCA needs at least two meshes")
+        raise InputError("PCA needs at least two meshes")
     if m <= d:
         w, U = _eigh_descending(_gram(A))
     else:  # more meshes than coordinates: the d x d covariance instead
@@ -144,11 +147,11 @@ def pca_from_centred(A: np.ndarray, variance: float | None = 0.999, components: 
     rank = int(np.sum(w > w[0] * 1e-12)) if w[0] > 0 else 0
     rank = min(rank, m - 1)
     if rank == 0:
-        raise ValueError("all meshes are identical: no variation to model")
+        raise InputError("all meshes are identical (after the alignment): no variation to model")
     lam_all = w[:rank] / (m - 1)
     if components is not None:
         if components < 1:
-            raise ValueError("--components must be at least 1")
+            raise InputError("--components must be at least 1")
         k = min(int(components), rank)
     else:
         cum = np.cumsum(lam_all) / lam_all.sum()
@@ -174,13 +177,20 @@ def build_basis(X: np.ndarray, faces: np.ndarray, variance: float | None = 0.999
     info: dict = {}
     t0 = time.perf_counter()
     if procrustes:
-        gpa = generalized_procrustes(X, procrustes)
+        with np.errstate(all="ignore"):  # a mesh of zero size gives NaN: said below, in one line
+            gpa = generalized_procrustes(X, procrustes)
+        if not np.isfinite(X).all():
+            bad = int(np.flatnonzero(~np.isfinite(X).reshape(X.shape[0], -1).all(axis=1))[0])
+            raise InputError(f"the Procrustes alignment failed for mesh {(names or [bad])[bad]} (are all its "
+                             "vertices in one point?); try --no-procrustes")
         info["procrustes_iterations"] = gpa["iterations"]
     info["procrustes_s"] = round(time.perf_counter() - t0, 3)
     m, n, _ = X.shape
     A = X.reshape(m, 3 * n)  # a view: the centring below is in place on X
     mean = A.mean(axis=0)
     A -= mean
+    if float(np.abs(A).max()) <= IDENTICAL_TOLERANCE * max(float(np.abs(mean).max()), np.finfo(float).tiny):
+        raise InputError("all meshes are identical (after the alignment): no variation to model")
     t1 = time.perf_counter()
     comps, lam, lam_all, coeffs = pca_from_centred(A, variance, components)
     info["pca_s"] = round(time.perf_counter() - t1, 3)

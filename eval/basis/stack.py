@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from realy_build.core import guard
+from realy_build.core.console import die_with_parent
 from realy_build.core.errors import InputError
 from realy_build.core.mesh import Mesh, read_mesh
 
@@ -18,10 +20,17 @@ MESH_SUFFIXES = (".obj", ".ply")
 
 
 def list_meshes(folder: str | Path) -> list[Path]:
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError("mesh folder not found", folder)
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    """The meshes (``.obj``, ``.ply``) directly in ``folder``, by name; hidden files (``.NAME``) are
+    skipped, and an entry with a mesh suffix that is not a readable regular file (a folder, a FIFO, a
+    broken link) is a one-line error naming it."""
+    folder = guard.check_input_dir(folder, "mesh folder (--meshes)")
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError as exc:
+        raise InputError(f"mesh folder cannot be read ({exc.strerror or exc})", folder) from None
+    files = [folder / n for n in names if not n.startswith(".") and Path(n).suffix.lower() in MESH_SUFFIXES]
+    for path in files:
+        guard.check_input_file(path, "mesh")
     if not files:
         raise InputError("no meshes (.obj, .ply) in the folder", folder)
     return files
@@ -30,7 +39,10 @@ def list_meshes(folder: str | Path) -> list[Path]:
 _FIRST: dict = {}
 
 
-def _init_reader(first_name: str, n: int, faces: np.ndarray) -> None:
+def _init_reader(first_name: str, n: int, faces: np.ndarray, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:  # a pool worker: it ends with the command, even after SIGKILL
+
+        die_with_parent(parent_pid)
     _FIRST.update(name=first_name, n=n, faces=faces)
 
 
@@ -79,27 +91,33 @@ def load_stack(files: list[Path], progress: bool = False, workers: int | None = 
         from tqdm import tqdm
 
         bar = tqdm(total=len(files), initial=1, desc="reading meshes", unit="mesh")
+    pool = None
     try:
         if workers > 1:
             from concurrent.futures import ProcessPoolExecutor
 
-            pool = ProcessPoolExecutor(workers, initializer=_init_reader, initargs=(files[0].name, n, first.faces))
-            results = pool.map(_read_checked, rest, chunksize=8)
+            from realy_build.core.console import signals_held, stop_pool
+
+            with signals_held():  # the readers are forked here; a stop signal comes after
+                pool = ProcessPoolExecutor(workers, initializer=_init_reader,
+                                           initargs=(files[0].name, n, first.faces, os.getpid()))
+                results = pool.map(_read_checked, rest, chunksize=8)
         else:
-            pool = None
             _init_reader(files[0].name, n, first.faces)
             results = map(_read_checked, rest)
-        try:
-            for i, (status, value) in enumerate(results, 1):
-                if status != "ok":
-                    raise InputError(str(value))
-                stack[i] = value
-                if bar is not None:
-                    bar.update()
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
+        for i, (status, value) in enumerate(results, 1):
+            if status != "ok":
+                raise InputError(str(value))
+            stack[i] = value
+            if bar is not None:
+                bar.update()
+    except BaseException:  # a bad mesh, SIGTERM or Ctrl-C: the readers stop now
+        if pool is not None:
+            stop_pool(pool)
+        raise
     finally:
         if bar is not None:
             bar.close()
+    if pool is not None:
+        pool.shutdown()
     return stack, first, [p.stem for p in files]

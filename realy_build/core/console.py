@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -83,30 +84,107 @@ class Terminated(BaseException):
         self.signum = signum
 
 
-def _raise_terminated(signum, frame):  # noqa: ARG001 - a signal handler's signature
+#: the signals that stop a command
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP", "SIGINT") if hasattr(signal, name))
+
+_STOPPED: list[int] = []  # the stop signals received since handle_termination
+
+
+def _raise_stop(signum: int):
+    if signum == getattr(signal, "SIGINT", None):
+        raise KeyboardInterrupt
     raise Terminated(signum)
 
 
-def handle_termination() -> None:
-    """Turn SIGTERM and SIGHUP into :class:`Terminated` in this (main) thread."""
-    import signal
+def _stop_here(signum, frame):  # noqa: ARG001 - a signal handler's signature
+    _STOPPED.append(signum)
+    _raise_stop(signum)
+
+
+def handle_termination() -> dict:
+    """SIGTERM, SIGHUP (:class:`Terminated`) and SIGINT (``KeyboardInterrupt``) raise in this
+    (main) thread, and are remembered: a library that catches ``BaseException`` (trimesh does, in
+    places) cannot swallow the stop; :func:`check_stop` raises it again. Returns the handlers they
+    had, for :func:`restore_handlers` (a command run in-process keeps its caller's)."""
     import threading
 
+    _STOPPED.clear()
     if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.signal(sig, _stop_here) for sig in STOP_SIGNALS}
+
+
+def check_stop() -> None:
+    """Raise the stop a signal asked for, if one came (and was swallowed on the way): call between
+    subjects and before outputs are moved into place."""
+    if _STOPPED:
+        _raise_stop(_STOPPED[0])
+
+
+@contextlib.contextmanager
+def signals_held():
+    """Hold SIGTERM, SIGHUP and SIGINT until the block ends (then they are delivered). Around the
+    few renames that put finished outputs in place, so they are never cut in two, and around the
+    forking of pool workers: a handler that raises inside ``os.fork``'s callbacks is lost with a
+    traceback, or leaves the pool half made. Workers inherit the held signals;
+    :func:`die_with_parent` takes them back."""
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
         return
-    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if sig is not None:
-            signal.signal(sig, _raise_terminated)
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
+def stop_pool(pool, timeout: float = 5.0) -> None:
+    """End a ``ProcessPoolExecutor`` now: queued work is cancelled, running workers get SIGTERM
+    (SIGKILL when they are still there after ``timeout`` seconds), and they are waited for, so that
+    nothing they would write can land after the caller cleaned up."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
+    results = getattr(pool, "_result_queue", None)  # shutdown() forgets it
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + timeout
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+    # A worker killed while sending a result leaves half a message in the result pipe, and the pool's
+    # thread waits for the rest forever (then so does the interpreter's exit). This process never
+    # writes there: with its copy of the writing end closed, no writer is left, the thread reads the
+    # end of the pipe, takes the pool as broken and ends.
+    if results is not None:
+        with contextlib.suppress(Exception):
+            results._writer.close()
+    if manager is not None:
+        manager.join(timeout)
+
+
+def restore_handlers(before: dict) -> None:
+    """Put back the signal handlers :func:`handle_termination` returned."""
+    for sig, handler in before.items():
+        if handler is not None:
+            signal.signal(sig, handler)
 
 
 def die_with_parent(parent_pid: int | None = None) -> None:
     """For a worker process: default signal handling, and exit when the parent process dies, also
     when it was killed with SIGKILL (Linux: the kernel sends SIGTERM, ``PR_SET_PDEATHSIG``; elsewhere
     a thread notices the new parent within a second)."""
-    import signal
     import threading
 
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
     parent = parent_pid if parent_pid is not None else os.getppid()
     if sys.platform.startswith("linux"):
@@ -127,6 +205,8 @@ def die_with_parent(parent_pid: int | None = None) -> None:
                 os._exit(143)
 
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+    if hasattr(signal, "pthread_sigmask"):  # held by the parent while forking (signals_held)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 _CONTEXT: list[tuple[str | None, str | None]] = []
@@ -208,7 +288,7 @@ def run_command(prog: str, body, input_error_code: int = 2) -> int:
     being worked on and the log file that holds the traceback, exit 1. No traceback reaches the user."""
     from .errors import InputError, UsageError
 
-    handle_termination()
+    handlers = handle_termination()
     try:
         return int(body())
     except UsageError as exc:
@@ -236,3 +316,4 @@ def run_command(prog: str, body, input_error_code: int = 2) -> int:
         return 1
     finally:
         _CONTEXT.clear()
+        restore_handlers(handlers)

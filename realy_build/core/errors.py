@@ -10,6 +10,19 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def printable(text) -> str:
+    """``text`` with every unprintable character (newline, tab, other control characters, the
+    undecodable bytes of a file name) written as its Python escape: one line, always UTF-8 encodable."""
+    text = str(text)
+    return text if text.isprintable() else "".join(c if c.isprintable() else _escape(c) for c in text)
+
+
+def _escape(c: str) -> str:
+    if 0xDC80 <= ord(c) <= 0xDCFF:  # a byte of a file name that is not UTF-8 (surrogateescape)
+        return f"\\x{ord(c) - 0xDC00:02x}"
+    return c.encode("unicode_escape").decode("ascii")
+
+
 class SubjectError(Exception):
     """A problem with one subject, as one line: ``subject ID: FILE: problem`` (parts optional)."""
 
@@ -26,7 +39,7 @@ class SubjectError(Exception):
         if self.path is not None:
             parts.append(self.path)
         parts.append(self.problem)
-        return ": ".join(parts)
+        return printable(": ".join(parts))  # a name holding a newline cannot split the line
 
 
 class InputError(SubjectError, ValueError):

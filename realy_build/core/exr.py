@@ -31,6 +31,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_path, parse_bytes
+from .guard import check_input_file
 
 MAGIC = 20000630
 _COMPRESSIONS = ["NONE", "RLE", "ZIPS", "ZIP", "PIZ", "PXR24", "B44", "B44A", "DWAA", "DWAB",
@@ -164,6 +165,7 @@ def _part_layout(attrs: dict, path: Path) -> dict:
 
 def read_exr(path) -> dict:
     """Read all channels of a scanline EXR (single- or multi-part) as ``{name: 2-D array}``."""
+    check_input_file(path, "OpenEXR file")  # a folder, a FIFO (which would hang), a link loop: one line
     return parse_bytes(path, _read, "OpenEXR", (ValueError, KeyError, IndexError, struct.error, zlib.error))
 
 

@@ -9,11 +9,13 @@ import contextlib
 import os
 import re
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .console import signals_held
 from .errors import InputError, UsageError
 
 _UMASK = os.umask(0)
@@ -116,11 +118,12 @@ def staged_outputs(out_dir: str | Path, tag: str):
     stage.mkdir()
     try:
         yield stage
-        for item in sorted(stage.iterdir()):
-            dest = out_dir / item.name
-            if item.is_dir() and dest.is_dir() and not dest.is_symlink():
-                shutil.rmtree(dest)
-            os.replace(item, dest)
+        with signals_held():
+            for item in sorted(stage.iterdir()):
+                dest = out_dir / item.name
+                if item.is_dir() and dest.is_dir() and not dest.is_symlink():
+                    shutil.rmtree(dest)
+                os.replace(item, dest)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 
@@ -139,10 +142,13 @@ def replaceable_problem(final: str | Path, owner: str) -> str | None:
         return f"cannot be read ({exc.strerror or exc})"
     if not entries:
         return None
+    marker = None
+    path = final / OUTPUT_MARKER
     try:
-        marker = (final / OUTPUT_MARKER).read_text(encoding="utf-8").strip()
+        if stat.S_ISREG(os.lstat(path).st_mode) and path.stat().st_size < 4096:  # never a FIFO
+            marker = path.read_text(encoding="utf-8").strip()
     except (OSError, UnicodeDecodeError):
-        marker = None
+        pass
     if marker == owner:
         return None
     if marker:
@@ -182,14 +188,15 @@ def staged_dir(final: str | Path, tag: str = "partial", owner: str | None = None
         if owner is not None:
             (stage / OUTPUT_MARKER).write_text(owner + "\n", encoding="utf-8")
             check_replaceable(final, owner)  # again: another process may have put something there
-        if final.exists():
-            old = final.parent / f".{final.name}.old-{os.getpid()}"
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-            stage.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            stage.rename(final)
+        with signals_held():
+            if final.exists():
+                old = final.parent / f".{final.name}.old-{os.getpid()}"
+                shutil.rmtree(old, ignore_errors=True)
+                final.rename(old)
+                stage.rename(final)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                stage.rename(final)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 

@@ -236,7 +236,7 @@ def check_output_dir(out: str | Path, flag: str = "--out", inputs: Iterable[str 
         raise UsageError(f"{flag} exists and is a file, not a folder", out)
     held = _inputs_inside(res, inputs)
     if held is not None:
-        what = "is" if held == res else "contains"
+        what = "is" if held in (res, Path(os.path.realpath(res))) else "contains"
         raise UsageError(f"{flag} {what} the input {held}: writing there could replace or delete it; "
                          "choose another folder", out)
     base = _nearest_existing(res, flag)

@@ -23,8 +23,11 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_path, parse_bytes
+from .guard import check_input_file
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: The largest image read (2^28 pixels, 16k x 16k): a header claiming more is refused before inflating.
+MAX_PIXELS = 1 << 28
 _COLOR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}  # samples per pixel -> PNG colour type
 _SAMPLES = {v: k for k, v in _COLOR_TYPE.items()}
 
@@ -64,6 +67,7 @@ def write_png(path, image: np.ndarray) -> None:
 
 def read_png(path) -> np.ndarray:
     """Read an 8-bit non-interlaced PNG as uint8 (H, W) gray or (H, W, C) with C = 2, 3 or 4."""
+    check_input_file(path, "PNG file")  # a folder, a FIFO (which would hang), a link loop: one line
     return parse_bytes(path, _read, "PNG", (ValueError, IndexError, struct.error, zlib.error))
 
 
@@ -93,9 +97,15 @@ def _read(buf: bytes, path: Path) -> np.ndarray:
         raise InputError(f"{what} PNGs are not supported (only 8-bit non-interlaced gray, gray+alpha, "
                          "RGB, RGBA)", path)
     bpp = _SAMPLES[ctype]
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
-    if raw.size != h * (1 + w * bpp):
-        raise InputError(f"PNG image data has {raw.size} bytes, expected {h * (1 + w * bpp)}", path)
+    if not w or not h or w * h > MAX_PIXELS:
+        raise InputError(f"PNG image is {w} x {h} pixels ({'empty' if not w * h else 'more than this reader takes'})",
+                         path)
+    expected = h * (1 + w * bpp)
+    inflate = zlib.decompressobj()  # at most the bytes the image needs: a deflate bomb cannot fill memory
+    raw = np.frombuffer(inflate.decompress(b"".join(idat), expected + 1), np.uint8)
+    if raw.size != expected:
+        more = " or more" if raw.size > expected else ""
+        raise InputError(f"PNG image data has {raw.size}{more} bytes, expected {expected}", path)
     rows = raw.reshape(h, 1 + w * bpp)
     filters = rows[:, 0]
     if filters.max() > 4:

@@ -21,10 +21,19 @@ in ``size_factor_range``: a bigger person normalised to template size. Every amp
 millimetres and converted with the subject's own metrical scale.
 """
 
-from .layout import generate_benchmark, has_default_shape_model, read_subject_truth, save_npz_deterministic
+from .layout import (
+    SYNTH_OWNER,
+    benchmark_root_problem,
+    check_benchmark_root,
+    generate_benchmark,
+    has_default_shape_model,
+    read_subject_truth,
+    save_npz_deterministic,
+)
 from .options import DEFAULT_BUMPS, SYNTH_FORMAT, SYNTH_JSON, Bump, RegionTruth, SubjectTruth, SynthOptions
 from .predictions import PREDICTION_KINDS, SamplePrediction, make_region_swap_prediction, make_sample_predictions
 
-__all__ = ["DEFAULT_BUMPS", "PREDICTION_KINDS", "SYNTH_FORMAT", "SYNTH_JSON", "Bump", "RegionTruth", "SamplePrediction",
-           "SubjectTruth", "SynthOptions", "generate_benchmark", "has_default_shape_model",
+__all__ = ["DEFAULT_BUMPS", "PREDICTION_KINDS", "SYNTH_FORMAT", "SYNTH_JSON", "SYNTH_OWNER", "Bump", "RegionTruth",
+           "SamplePrediction", "SubjectTruth", "SynthOptions", "benchmark_root_problem", "check_benchmark_root",
+           "generate_benchmark", "has_default_shape_model",
            "make_region_swap_prediction", "make_sample_predictions", "read_subject_truth", "save_npz_deterministic"]

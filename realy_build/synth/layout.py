@@ -3,10 +3,13 @@ with its ``ground_truth/`` folder, and reading that truth back."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
-import shutil
+import os
+import re
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,10 +18,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import provenance
-from ..core.errors import InputError
+from ..core.console import signals_held
+from ..core.errors import InputError, UsageError
 from ..core.face import OUTER_EYE_DISTANCE_MM, OUTER_EYE_KEYPOINTS, mm_per_unit_from_keypoints
-from ..core.fileio import atomic_path, staged_dir, write_text_atomic
+from ..core.fileio import OUTPUT_MARKER, atomic_path, pid_alive, replaceable_problem, staged_outputs, write_text_atomic
 from ..core.geometry import largest_piece, vertex_normals
+from ..core.guard import check_number
 from ..core.keypoints import BarycentricKeypoints
 from ..core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR, REGIONS
 from ..core.mesh import Mesh
@@ -26,7 +31,7 @@ from ..core.obj import read_obj, write_obj, write_points_obj
 from ..core.transforms import Similarity, random_pose
 from ..template_masks import face_part, region_vertex_sets
 from .options import (
-    MAX_JITTER,
+    MAX_SUBJECTS,
     MIN_METRICAL_SCALE_LINES,
     NPZ_DATE,
     SYNTH_FORMAT,
@@ -120,7 +125,7 @@ def _express_in_faces(template_faces: np.ndarray, tri: np.ndarray, bary: np.ndar
 
 
 def _make_subject(index: int, template: Mesh, keypoint_def: BarycentricKeypoints, prep: _Prepared,
-                  options: SynthOptions, seed: int, out_root: Path) -> SubjectTruth:
+                  options: SynthOptions, seed: int, write_root: Path, out_root: Path) -> SubjectTruth:
     sid = str(index)
     rng = _subject_rng(seed, index)
     size_factor = float(rng.uniform(*options.size_factor_range))
@@ -186,93 +191,159 @@ def _make_subject(index: int, template: Mesh, keypoint_def: BarycentricKeypoints
         tri, w = _express_in_faces(template.faces, src[used], bary[used], sub_mesh.faces, face_src[face_mask])
         regions[name] = RegionTruth(used, tri, w, prep.region_vertices[name], sub_mesh.n_faces)
 
-    # ---- write: staged subject folders, then atomic renames
-    gt_final, reg_final = out_root / GROUND_TRUTH_DIR / sid, out_root / REGION_DIR / sid
-    with staged_dir(gt_final) as gt:
-        write_obj(gt / "retopo.obj", retopo, precision=options.precision)
-        write_obj(gt / "scan.obj", scan, precision=options.precision)
-        write_obj(gt / "scan_raw.obj", Mesh(raw.apply(scan_v), scan_f), precision=options.raw_precision)
-        _write_json(gt / "transform.json", {
-            "convention": "raw = s * R @ aligned + t (column vectors); aligned = R.T @ (raw - t) / s",
-            "aligned": "scan.obj", "raw": "scan_raw.obj", "units": "scan units (mm = units * mm_per_unit)",
-            "mm_per_unit": ms, "s": float(raw.scale), **raw.to_json(),
-        })
-        arrays: dict[str, np.ndarray] = {"scan_tri": src.astype(np.int64), "scan_bary": bary}
-        for name, reg in regions.items():
-            arrays[f"{name}_scan_vertices"] = reg.scan_vertices.astype(np.int64)
-            arrays[f"{name}_tri"] = reg.tri.astype(np.int64)
-            arrays[f"{name}_bary"] = reg.bary
-            arrays[f"{name}_template_vertices"] = reg.template_vertices.astype(np.int64)
-        save_npz_deterministic(gt / "regions.npz", arrays)
-        with staged_dir(reg_final) as reg_dir:  # replaced first, then the ground truth
-            for name, mesh in region_meshes.items():
-                write_obj(reg_dir / f"{name}.obj", mesh, precision=options.precision)
-            write_points_obj(out_root / KEYPOINT_DIR / f"{sid}.obj", keypoints)
+    # ---- write (into the benchmark's staging folder: nothing is seen before the whole benchmark is done)
+    gt, reg_dir = write_root / GROUND_TRUTH_DIR / sid, write_root / REGION_DIR / sid
+    gt.mkdir(parents=True)
+    reg_dir.mkdir(parents=True)
+    write_obj(gt / "retopo.obj", retopo, precision=options.precision)
+    write_obj(gt / "scan.obj", scan, precision=options.precision)
+    write_obj(gt / "scan_raw.obj", Mesh(raw.apply(scan_v), scan_f), precision=options.raw_precision)
+    _write_json(gt / "transform.json", {
+        "convention": "raw = s * R @ aligned + t (column vectors); aligned = R.T @ (raw - t) / s",
+        "aligned": "scan.obj", "raw": "scan_raw.obj", "units": "scan units (mm = units * mm_per_unit)",
+        "mm_per_unit": ms, "s": float(raw.scale), **raw.to_json(),
+    })
+    arrays: dict[str, np.ndarray] = {"scan_tri": src.astype(np.int64), "scan_bary": bary}
+    for name, reg in regions.items():
+        arrays[f"{name}_scan_vertices"] = reg.scan_vertices.astype(np.int64)
+        arrays[f"{name}_tri"] = reg.tri.astype(np.int64)
+        arrays[f"{name}_bary"] = reg.bary
+        arrays[f"{name}_template_vertices"] = reg.template_vertices.astype(np.int64)
+    save_npz_deterministic(gt / "regions.npz", arrays)
+    for name, mesh in region_meshes.items():
+        write_obj(reg_dir / f"{name}.obj", mesh, precision=options.precision)
+    write_points_obj(write_root / KEYPOINT_DIR / f"{sid}.obj", keypoints)
+    gt_final = out_root / GROUND_TRUTH_DIR / sid
 
     return SubjectTruth(sid, ms, size_factor, retopo, keypoints, raw, regions, scan_v.shape[0], scan_f.shape[0],
                         gt_final, params)
 
 
-def _previous_subject_ids(out_root: Path) -> set[str]:
-    """Subject ids of an earlier synthetic benchmark in ``out_root`` (from its synth.json)."""
+#: The command that owns a benchmark folder (its :data:`~realy_build.core.fileio.OUTPUT_MARKER`).
+SYNTH_OWNER = "realy-build synth"
+#: What :func:`generate_benchmark` writes at the top of a benchmark folder (the CLI adds
+#: ``template_masks/``, ``template_masks.png`` and, when asked, a predictions folder).
+BENCHMARK_ENTRIES = (KEYPOINT_DIR, REGION_DIR, GROUND_TRUTH_DIR, METRICAL_SCALE_FILE, SYNTH_JSON, OUTPUT_MARKER)
+_STAGE_TAG = "synth"
+_OWN_STAGE = re.compile(rf"^\.{_STAGE_TAG}\.partial-(\d+)$")
+
+
+def _is_synth_json(path: Path) -> bool:
     try:
-        meta = json.loads((out_root / SYNTH_JSON).read_text())
-        if meta.get("format") == SYNTH_FORMAT:
-            return {str(s["id"]) for s in meta.get("subjects", [])}
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    return set()
+        if not path.is_file() or path.stat().st_size > 1 << 26:  # never open a FIFO or a huge file
+            return False
+        return json.loads(path.read_text(encoding="utf-8")).get("format") == SYNTH_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
-def _remove_subject(out_root: Path, sid: str) -> None:
-    for folder in (out_root / REGION_DIR / sid, out_root / GROUND_TRUTH_DIR / sid):
-        if folder.is_dir():
-            shutil.rmtree(folder)
-    (out_root / KEYPOINT_DIR / f"{sid}.obj").unlink(missing_ok=True)
+def benchmark_root_problem(out_root: str | Path) -> str | None:
+    """Why ``out_root`` may not receive a synthetic benchmark, or None when it may: it does not
+    exist, is empty, holds only what a killed synth run left (its staging folder), or is an
+    earlier synthetic benchmark (marked by :data:`SYNTH_OWNER`, or, written before the marker
+    existed, with its ``synth.json``). Anything else (a real REALY benchmark, a home folder) is
+    left alone: a benchmark there would replace its ``REALY_scan_region/`` and ``metrical_scale.txt``."""
+    root = Path(out_root)
+    problem = replaceable_problem(root, SYNTH_OWNER)
+    if problem is None or not root.is_dir() or root.is_symlink():
+        return problem
+    if not os.path.lexists(root / OUTPUT_MARKER) and _is_synth_json(root / SYNTH_JSON):
+        return None  # a benchmark of an earlier version of this command
+    try:
+        names = os.listdir(root)
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    leftovers = [n for n in names if (m := _OWN_STAGE.match(n)) is None or pid_alive(int(m[1]))]
+    return problem if leftovers else None
+
+
+def check_benchmark_root(out_root: str | Path, flag: str = "--out") -> None:
+    """A :class:`UsageError` when :func:`benchmark_root_problem` finds one."""
+    problem = benchmark_root_problem(out_root)
+    if problem is not None:
+        raise UsageError(f"{flag} {problem}", out_root)
+
+
+def check_benchmark_arguments(n_subjects, seed, options: SynthOptions) -> None:
+    """One-line :class:`UsageError` for a subject count, seed or option that cannot be used."""
+    check_number(n_subjects, "the number of subjects", minimum=1, maximum=MAX_SUBJECTS, integer=True)
+    check_number(seed, "the seed", minimum=0, integer=True)
+    options.check()
+
+
+def _missing_folders(path: Path) -> list[Path]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    for p in [path, *path.parents]:
+        if os.path.lexists(p):
+            break
+        missing.append(p)
+    return missing
+
+
+#: ``extra_outputs(stage, truths)``: writes more files into the benchmark's staging folder (the
+#: folder that becomes ``out_root``) and returns keys to add to ``synth.json``, or None.
+ExtraOutputs = Callable[[Path, "list[SubjectTruth]"], "dict[str, Any] | None"]
 
 
 def generate_benchmark(template_mesh: Mesh, template_keypoint_def: BarycentricKeypoints, masks, out_root: str | Path,
                        n_subjects: int, seed: int, options: SynthOptions | None = None, *,
-                       template_name: str = "template", progress: bool = False) -> list[SubjectTruth]:
+                       template_name: str = "template", progress: bool = False,
+                       extra_outputs: ExtraOutputs | None = None) -> list[SubjectTruth]:
     """Write a synthetic REALY benchmark of ``n_subjects`` (ids "1".."N") under ``out_root``.
 
     Layout (aligned frame): ``REALY_HIFI3D_keypoints/<id>.obj``, ``REALY_scan_region/<id>/<region>.obj``,
     ``metrical_scale.txt``; ground truth in ``ground_truth/<id>/`` (``retopo.obj``, ``scan.obj``,
-    ``scan_raw.obj``, ``transform.json``, ``regions.npz``); ``synth.json`` is written last and marks a
-    complete benchmark. Every file is written atomically, subject folders are staged then renamed.
+    ``scan_raw.obj``, ``transform.json``, ``regions.npz``); ``synth.json`` marks a complete benchmark.
     The same seed gives byte-identical files.
+
+    Everything is checked first (the arguments, the template and its masks, and that ``out_root``
+    is new, empty or an earlier synthetic benchmark: :func:`benchmark_root_problem`), then written
+    into a staging folder inside ``out_root`` and moved into place only when the whole benchmark is
+    done (those entries of an earlier benchmark are replaced; other files in ``out_root`` are left
+    alone). A failure or a stop signal leaves ``out_root`` as it was, and a folder this call
+    created is removed again.
     """
     from tqdm import tqdm
 
     options = options or SynthOptions()
-    if not 0.0 <= options.jitter <= MAX_JITTER:
-        raise InputError(f"jitter must be in [0, {MAX_JITTER}] (larger values can flip scan triangles), "
-                         f"got {options.jitter}")
-    if n_subjects < 1:
-        raise InputError(f"need at least one subject, got {n_subjects}")
-    out_root = Path(out_root)
-    out_root.mkdir(parents=True, exist_ok=True)
-    (out_root / KEYPOINT_DIR).mkdir(exist_ok=True)
-    (out_root / REGION_DIR).mkdir(exist_ok=True)
-    (out_root / GROUND_TRUTH_DIR).mkdir(exist_ok=True)
-    previous_ids = _previous_subject_ids(out_root)
-    if (out_root / SYNTH_JSON).exists():
-        (out_root / SYNTH_JSON).unlink()  # the benchmark is incomplete until this run finishes
-
+    check_benchmark_arguments(n_subjects, seed, options)
+    out_root = Path(os.path.realpath(out_root))
+    check_benchmark_root(out_root)
     prep = _prepare(template_mesh, template_keypoint_def, masks, options)
-    truths = []
-    for i in tqdm(range(1, n_subjects + 1), desc="synth subjects", unit="subject", disable=not progress):
-        truths.append(_make_subject(i, template_mesh, template_keypoint_def, prep, options, seed, out_root))
+    created = _missing_folders(out_root)
+    held = contextlib.ExitStack()
+    try:
+        with held, staged_outputs(out_root, _STAGE_TAG) as stage:
+            for folder in (KEYPOINT_DIR, REGION_DIR, GROUND_TRUTH_DIR):
+                (stage / folder).mkdir()
+            truths = []
+            for i in tqdm(range(1, n_subjects + 1), desc="synth subjects", unit="subject", disable=not progress):
+                truths.append(_make_subject(i, template_mesh, template_keypoint_def, prep, options, seed, stage,
+                                            out_root))
+            scales = [t.mm_per_unit for t in truths]
+            padded = scales + [scales[-1]] * max(0, MIN_METRICAL_SCALE_LINES - len(scales))
+            write_text_atomic(stage / METRICAL_SCALE_FILE, "".join(f"{s:.18e}\n" for s in padded))
+            extra = extra_outputs(stage, truths) if extra_outputs is not None else None
+            _write_json(stage / SYNTH_JSON, {**_synth_json(template_mesh, template_keypoint_def, prep, options,
+                                                           template_name, seed, n_subjects, truths, padded),
+                                             **(extra or {})})
+            write_text_atomic(stage / OUTPUT_MARKER, SYNTH_OWNER + "\n")
+            held.enter_context(signals_held())  # the moves into place (leaving this block) are not cut short
+            (out_root / SYNTH_JSON).unlink(missing_ok=True)  # incomplete until the new one is in place
+    except BaseException:
+        for folder in created:  # the folders this call made, when they stayed empty
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+    return truths
 
-    for sid in sorted(previous_ids - {t.subject_id for t in truths}):  # subjects of an earlier, larger run
-        _remove_subject(out_root, sid)
 
-    scales = [t.mm_per_unit for t in truths]
-    padded = scales + [scales[-1]] * max(0, MIN_METRICAL_SCALE_LINES - len(scales))
-    write_text_atomic(out_root / METRICAL_SCALE_FILE, "".join(f"{s:.18e}\n" for s in padded))
-
+def _synth_json(template_mesh: Mesh, template_keypoint_def: BarycentricKeypoints, prep: _Prepared,
+                options: SynthOptions, template_name: str, seed: int, n_subjects: int, truths: list[SubjectTruth],
+                padded: list[float]) -> dict[str, Any]:
     n_face_vertices = int(prep.subdivision.corner_vertices.size)
-    _write_json(out_root / SYNTH_JSON, {
+    return {
         "format": SYNTH_FORMAT,
         "template": template_name,
         "seed": int(seed),
@@ -283,7 +354,7 @@ def generate_benchmark(template_mesh: Mesh, template_keypoint_def: BarycentricKe
         "mm_per_unit": prep.mm_per_unit,
         "mm_per_unit_source": ("SynthOptions.mm_per_unit (the template's known units)" if options.mm_per_unit else
                                f"outer eye corners {OUTER_EYE_KEYPOINTS} = {OUTER_EYE_DISTANCE_MM} mm"),
-        "metrical_scale_padding_lines": len(padded) - len(scales),
+        "metrical_scale_padding_lines": len(padded) - len(truths),
         "keypoints": len(template_keypoint_def),
         "options": options.to_json(),
         "subjects": [{
@@ -296,8 +367,7 @@ def generate_benchmark(template_mesh: Mesh, template_keypoint_def: BarycentricKe
             "shape_parameters_mm": t.shape_parameters_mm,
         } for t in truths],
         "made_by": provenance(),
-    })
-    return truths
+    }
 
 
 SHAPE_FIELDS: tuple[str, ...] = ("size_factor_range", "scale_sd", "scale_limit", "global_rbf_count",

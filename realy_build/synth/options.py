@@ -19,6 +19,13 @@ MIN_METRICAL_SCALE_LINES = 2  # the official REALY code indexes metrical_scale.t
 MAX_JITTER = 0.2  # lattice jitter bound that keeps every sub-triangle's orientation
 NPZ_DATE = (1980, 1, 1, 0, 0, 0)  # fixed zip timestamp: regions.npz is byte-identical across runs
 
+# What a benchmark may ask for: the CLI's flags and generate_benchmark refuse values outside (a
+# density of 9 already gives 81x the template's face triangles; more would not fit in memory).
+MAX_SUBJECTS = 10_000
+MAX_DENSITY = 8
+MAX_HOLES = 100
+MAX_NOISE_MM = 10.0  # Gaussian scan noise; a real scanner's is about 0.1 mm
+
 
 # ------------------------------------------------------------------------------------- options
 
@@ -89,6 +96,30 @@ class SynthOptions:
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
+
+    def check(self) -> SynthOptions:
+        """The options when every number is usable (type, finite, in range); else a one-line
+        :class:`~realy_build.core.errors.UsageError` naming the option."""
+        from ..core.guard import check_number
+
+        check_number(self.density, "density", minimum=1, maximum=MAX_DENSITY, integer=True)
+        check_number(self.noise_mm, "noise_mm", minimum=0.0, maximum=MAX_NOISE_MM)
+        check_number(self.holes, "holes", minimum=0, maximum=MAX_HOLES, integer=True)
+        check_number(self.jitter, "jitter", minimum=0.0, maximum=MAX_JITTER)
+        check_number(self.face_margin_mm, "face_margin_mm", minimum=0.0, maximum=1000.0)
+        if self.mm_per_unit is not None:
+            check_number(self.mm_per_unit, "mm_per_unit", minimum=0.0, min_open=True)
+        low, high = (check_number(r, "hole_radius_mm", minimum=0.0, min_open=True) for r in self.hole_radius_mm)
+        if low > high:
+            from ..core.errors import UsageError
+
+            raise UsageError(f"hole_radius_mm must be (smallest, largest), got {self.hole_radius_mm}")
+        for r in self.size_factor_range + self.raw_scale_range:
+            check_number(r, "a scale range", minimum=0.0, min_open=True)
+        check_number(self.raw_translation_mm, "raw_translation_mm", minimum=0.0)
+        check_number(self.precision, "precision", minimum=1, maximum=17, integer=True)
+        check_number(self.raw_precision, "raw_precision", minimum=1, maximum=17, integer=True)
+        return self
 
 
 # ------------------------------------------------------------------------------- result types
