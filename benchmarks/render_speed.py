@@ -35,6 +35,15 @@ fx = fy = 2500, the frontal view + 4 random views of seed 0, black background):
    reference settings with another seed; a noise-free image would score about 3 dB above the PSNR
    between the two references.
 
+6. ``--without-denoiser`` (with ``--blender /usr/bin/blender``, Debian's 3.4 built without
+   OpenImageDenoise): instead of the search, the fewest samples without denoising that keep the
+   40 dB, for ``[cycles.without_denoiser]`` in realy.toml -- samples 16, 24, 32, 48, ... upwards with
+   the preset's adaptive sampling until the criterion holds, then the adaptive threshold (0.005,
+   0.02, off) at that count and the one below it; the fastest that keeps 40 dB is the choice. Last
+   row: the preset itself as that Blender renders it with the choice (its fallback), scored the same.
+   ``--blender BINARY`` runs every render (and the reference: shading differs between Blender
+   versions) with that binary (``BINARY -b -P benchmarks/render_speed.py -- --worker SPEC``).
+
 Everything other than the Cycles settings (camera, lights, colour management "Standard", black
 world) is the preset's in every configuration. Timings are wall-clock on a shared machine: other work
 running at the same time slows them down (the load average is recorded before and after every
@@ -46,6 +55,7 @@ Usage::
     .venv/bin/python benchmarks/render_speed.py [--quick] [--out results.json]
         [--reference-views K] [--no-search] [--noise-check] [--repeat N] [--work DIR]
         [--data MENPO3D_DATA] [--mesh SCAN.obj] [--set KEY=VALUE] [--keep-renders] [--fresh-reference]
+        [--blender BINARY] [--without-denoiser]
 
 ``--quick``: 2 views at 512 x 512 (fx = 1250), a 256-sample reference and a smaller search; a smoke
 test of ~5-10 minutes. The full run on an idle 2-core machine: the reference once (~15-20 min per view,
@@ -84,6 +94,7 @@ KEYS = ("samples", "adaptive_sampling", "adaptive_threshold", "denoise", "denois
         "denoise_passes", "max_bounces", "diffuse_bounces",
         "glossy_bounces", "persistent_data", "tile_size", "threads")
 LIGHT_PATHS = ((12, 4, 4), (4, 2, 1), (2, 1, 1))
+WITHOUT_DENOISER_GRID = (16, 24, 32, 48, 64, 96, 128, 192, 256)
 REF_SEED = 1  # Cycles seed of the reference: its noise is independent of the candidates' (seed 0)
 
 
@@ -205,6 +216,62 @@ def _worker(spec_path: str) -> int:
     return 0
 
 
+def _handler_only_worker(spec: dict) -> int:
+    """The baseline of ``--signal-latency``: render_subject behind ``run_command`` (SIGTERM raises
+    in the main thread when Python next runs, staging removed on the way out) without the command
+    line's watcher thread."""
+    from realy_build.core.console import run_command
+    from realy_build.rendering.views import render_subject
+
+    cfg = load_config("realy", spec["overrides"])
+    return run_command("render_speed", lambda: render_subject(spec["mesh"], spec["out"], cfg, 0, quiet=True) and 0)
+
+
+LATENCY_OVERRIDES = ["image.width=512", "image.height=512", "camera.fx=1250.0", "camera.fy=1250.0", "camera.cx=256.0",
+                     "camera.cy=256.0", "cycles.samples=256", "cycles.adaptive_sampling=false", "cycles.denoise=false",
+                     "views.random=0", "output.crop_size=0"]
+
+
+def signal_latency(args) -> int:
+    """SIGTERM 2 s into one Cycles render of james (512 x 512, 256 samples: ~20-30 s on 2 cores):
+    seconds to the exit of ``realy-render`` (its watcher thread ends the process during the render)
+    and of the baseline (Python's handler alone: it runs when the render returns, inside Cycles'
+    Python render callback, where Blender swallows the exception; ``cycles_render`` raises it again
+    after the render), the exit code, and whether each left its staging folder or wrote its output.
+    Both in this run, one after the other."""
+    mesh = (args.mesh or find_data(args.data) / "james.obj").resolve()
+    rows = []
+    for mode in ("realy-render", "python handler only"):
+        out = args.work / "latency" / mode.replace(" ", "-") / "james"
+        shutil.rmtree(out.parent, ignore_errors=True)
+        out.parent.mkdir(parents=True)
+        if mode == "realy-render":
+            cmd = [sys.executable, "-m", "realy_build.render", "--mesh", str(mesh), "--out", str(out), "--quiet",
+                   *sum((["--set", o] for o in LATENCY_OVERRIDES), [])]
+        else:
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--handler-only-worker",
+                   json.dumps({"mesh": str(mesh), "out": str(out), "overrides": LATENCY_OVERRIDES})]
+        proc = subprocess.Popen(cmd, cwd=str(ROOT), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "PYTHONPATH": str(ROOT)})
+        t0 = time.monotonic()
+        while not list(out.parent.glob(".james.partial-*")) and proc.poll() is None and time.monotonic() - t0 < 120:
+            time.sleep(0.02)
+        time.sleep(2.0)
+        t_sig = time.monotonic()
+        proc.send_signal(15)
+        err = proc.communicate(timeout=900)[1]
+        seconds = time.monotonic() - t_sig
+        left = [p.name for p in out.parent.glob(".james.*")]
+        rows.append({"mode": mode, "exit_code": proc.returncode, "seconds_to_exit": round(seconds, 3),
+                     "staging_left": left, "output_written": out.exists(),
+                     "last_line": (err.strip().splitlines() or [""])[-1]})
+        print(f"{mode:<20} exit {proc.returncode} {seconds:7.2f} s after SIGTERM, staging left {left}, output "
+              f"{'written' if out.exists() else 'not written'}: {rows[-1]['last_line']}", flush=True)
+    write_results(args.out, {"benchmark": "render_speed --signal-latency", "machine": machine_info(),
+                             "overrides": LATENCY_OVERRIDES, "mesh": str(mesh), "runs": rows})
+    return 0
+
+
 def _blender_defaults(bpy) -> dict:
     """Blender's factory Cycles settings: the RNA defaults of CyclesRenderSettings / RenderSettings."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -215,7 +282,7 @@ def _blender_defaults(bpy) -> dict:
              "max_bounces", "diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
              "transparent_max_bounces", "caustics_reflective", "caustics_refractive", "tile_size", "use_auto_tile",
              "use_light_tree", "sample_clamp_direct", "sample_clamp_indirect", "filter_width", "seed")
-    out = {n: cyc_props[n].default for n in names}
+    out = {n: cyc_props[n].default for n in names if n in cyc_props.keys()}  # (no light tree before 3.5)
     out["adaptive_threshold"] = float(f"{out['adaptive_threshold']:.6g}")  # float32 0.0099999998 -> 0.01
     out["denoiser"] = scene.cycles.denoiser  # the enum's RNA default is a bit flag; the scene's value is clean
     for n in ("denoising_quality", "denoising_prefilter", "denoising_input_passes"):
@@ -253,8 +320,11 @@ def _toml(v) -> str:
     return str(v)
 
 
-def cycles_overrides(c: dict) -> list[str]:
-    return [f"cycles.{k}={_toml(v)}" for k, v in c.items()]
+def cycles_overrides(c: dict, prefix: str = "cycles") -> list[str]:
+    out = []
+    for k, v in c.items():
+        out += cycles_overrides(v, f"{prefix}.{k}") if isinstance(v, dict) else [f"{prefix}.{k}={_toml(v)}"]
+    return out
 
 
 def config_id(c: dict) -> str:
@@ -280,9 +350,14 @@ class Runner:
         spec_path.write_text(json.dumps(spec, indent=1))
         log = self.logs / f"{label}.log"
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        script = str(Path(__file__).resolve())
+        if self.args.blender:  # a Blender binary runs this script as the worker (its own Python and bpy)
+            cmd = [str(self.args.blender), "-b", "--factory-startup", "--python-exit-code", "1", "-P", script, "--",
+                   "--worker", str(spec_path)]
+        else:
+            cmd = [sys.executable, script, "--worker", str(spec_path)]
         with open(log, "w") as fh:
-            proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(spec_path)],
-                                  stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
+            proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
         if proc.returncode:
             tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:])
             raise SystemExit(f"render_speed: the render of {label} failed ({proc.returncode}); log {log}:\n{tail}")
@@ -353,7 +428,10 @@ def summarise(result: dict) -> dict:
             "mean_render_cpu_s_per_view": round(float(np.mean(cpus)), 3) if cpus else None,
             "cpu_utilisation": util,
             "total_s": result["manifest"]["seconds"], "breakdown": split,
-            "denoise_effective": result["manifest"]["cycles"]["denoise"], "blender": result["manifest"]["blender"]}
+            "denoise_effective": result["manifest"]["cycles"]["denoise"], "blender": result["manifest"]["blender"],
+            # what was rendered: a Blender without OpenImageDenoise renders cycles.without_denoiser instead
+            "samples_effective": result["manifest"]["cycles"]["samples"],
+            "denoiser_missing": bool(result["manifest"]["cycles"].get("denoiser_missing"))}
 
 
 def code_hash() -> str:
@@ -373,8 +451,8 @@ def get_reference(runner: Runner, args, preset_cycles: dict, blender: str, mesh:
     cfg = load_config("realy", runner.base + cycles_overrides(ref_cycles))
     for k in ("source", "views"):
         cfg.pop(k, None)
-    for k in ("denoise_quality", "denoise_prefilter", "denoise_passes"):  # no denoising in a reference
-        cfg["cycles"].pop(k, None)
+    for k in ("denoise_quality", "denoise_prefilter", "denoise_passes", "without_denoiser"):  # no denoising in a
+        cfg["cycles"].pop(k, None)                                                          # reference
     cfg.pop("output", None)
     # The key: everything in the config that sets the pixels, the mesh files, Blender. Not render.py's code
     # (edited often): its hash is stored and compared, and every scored run checks its cameras and lights
@@ -479,6 +557,41 @@ class Search:
         return self.best_of(recs, recs[0])
 
 
+def without_denoiser_search(search: Search, preset: dict) -> dict:
+    """The fewest samples (of :data:`WITHOUT_DENOISER_GRID`) that keep 40 dB without denoising,
+    with the preset's adaptive sampling; then the adaptive threshold at that count (0.005, 0.02,
+    off: is it the threshold or the count that limits?); then the preset itself with
+    ``cycles.without_denoiser`` set to the fastest configuration found, which is what a Blender
+    without OpenImageDenoise renders (with the bpy wheel, which has it, that row is the denoised
+    preset). Returns the rows and the choice, for ``[cycles.without_denoiser]`` in realy.toml."""
+    base = {**preset, "denoise": False}
+    recs = []
+    for samples in WITHOUT_DENOISER_GRID:
+        recs.append(search.evaluate({**base, "samples": samples}, "no-denoiser"))
+        if recs[-1]["ok"]:
+            break
+    found = recs[-1]["cycles"]["samples"] if recs[-1]["ok"] else None
+    if found is not None:
+        lower = [s for s in WITHOUT_DENOISER_GRID if s < found][-1:]
+        for samples in [found, *lower]:
+            for thr in (0.005, 0.02):
+                recs.append(search.evaluate({**base, "samples": samples, "adaptive_sampling": True,
+                                             "adaptive_threshold": thr}, "no-denoiser"))
+            recs.append(search.evaluate({**base, "samples": samples, "adaptive_sampling": False}, "no-denoiser"))
+    ok = [r for r in recs if r["ok"]]
+    best = min(ok, key=lambda r: r["mean_s_per_view"]) if ok else None
+    out = {"grid": list(WITHOUT_DENOISER_GRID), "rows": [r["id"] for r in recs], "chosen": None, "preset_check": None}
+    if best is not None:
+        c = best["cycles"]
+        table = {k: c[k] for k in ("samples", "adaptive_sampling", "adaptive_threshold")}
+        out["chosen"] = {**table, "min_psnr_fg_db": best["min_psnr_fg_db"], "mean_s_per_view": best["mean_s_per_view"],
+                         "row": best["n"]}
+        check = search.evaluate({**preset, "without_denoiser": table}, "preset+fb")
+        out["preset_check"] = (f"row {check['n']}: denoise effective {check['denoise_effective']}, min foreground "
+                               f"PSNR {check['min_psnr_fg_db']:.2f} dB, {check['mean_s_per_view']:.2f} s/view")
+    return out
+
+
 def row(r: dict) -> str:
     c = r["cycles"]
     adapt = f"{c['adaptive_threshold']:g}" if c["adaptive_sampling"] else "off"
@@ -489,7 +602,12 @@ def row(r: dict) -> str:
     if c["denoise"]:  # quality / prefilter / guide passes, one letter each (H B F / A F N / N A R)
         dn = (c.get("denoise_quality", "HIGH")[0] + c.get("denoise_prefilter", "ACCURATE")[0]
               + {"RGB_ALBEDO_NORMAL": "N", "RGB_ALBEDO": "A", "RGB": "R"}[c.get("denoise_passes", "RGB_ALBEDO_NORMAL")])
-    return (f"{r['n']:>3} {r['stage']:<10} {c['samples']:>5} {adapt:>6} {dn:>4} {lp:>8} "
+    spp = str(c["samples"])
+    if r.get("denoiser_missing"):  # asked for denoising, rendered cycles.without_denoiser instead
+        spp, dn = f"{c['samples']}>{r['samples_effective']}", "none"
+        fb = c.get("without_denoiser", {})
+        adapt = f"{fb.get('adaptive_threshold', 0):g}" if fb.get("adaptive_sampling", True) else "off"
+    return (f"{r['n']:>3} {r['stage']:<10} {spp:>5} {adapt:>6} {dn:>4} {lp:>8} "
             f"{'on' if c['persistent_data'] else 'off':>4} {c['tile_size']:>5} {c['threads'] or 'auto':>4} "
             f"{r['mean_s_per_view']:7.2f} {r['mean_render_cpu_s_per_view'] or 0:6.1f} "
             f"{r['cpu_utilisation'] or 0:4.2f}  [{per}]  {r['min_psnr_db']:6.2f} {r['min_psnr_fg_db']:6.2f} [{fg}] "
@@ -503,7 +621,9 @@ LEGEND = ("s/view: mean wall seconds per view (RGB + depth render + files); cpu_
           "Cycles renders, all threads;\nutil: cpu_s / (render wall s x threads), below ~0.9 when other work shares "
           "the cores; PSNR / fgPSNR: minimum over the views, whole image / foreground mask, dB; "
           "bounces: max/diffuse/glossy; adapt: adaptive threshold; dn: OpenImageDenoise quality (High/Balanced/"
-          "Fast), prefilter (Accurate/Fast/None), guide passes (albedo+Normal, Albedo, Rgb only)")
+          "Fast), prefilter (Accurate/Fast/None), guide passes (albedo+Normal, Albedo, Rgb only);\n"
+          "spp 4>24, dn none: denoising asked for, but this Blender has no OpenImageDenoise: it rendered "
+          "cycles.without_denoiser (24 samples) instead")
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -541,7 +661,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--skip-defaults", action="store_true",
                     help="exploration only: do not time Blender's defaults (the ratio is then not reported)")
     ap.add_argument("--keep-renders", action="store_true", help="keep every configuration's images in the work folder")
+    ap.add_argument("--blender", type=Path, default=None, metavar="BINARY",
+                    help="render with this Blender binary (e.g. Debian's /usr/bin/blender 3.4) instead of the bpy "
+                         "wheel; the reference is then that Blender's own")
+    ap.add_argument("--without-denoiser", action="store_true",
+                    help="instead of the search: the fewest samples that keep 40 dB without denoising (for "
+                         "cycles.without_denoiser, used by Blenders without OpenImageDenoise), samples "
+                         f"{WITHOUT_DENOISER_GRID} upwards, then the adaptive threshold at that count, then the preset "
+                         "as a Blender without OpenImageDenoise renders it with the count found")
+    ap.add_argument("--signal-latency", action="store_true",
+                    help="instead of the search: seconds from SIGTERM, sent 2 s into a long Cycles render, to the "
+                         "exit of realy-render, and of the same render behind Python's signal handler alone")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--handler-only-worker", default=None, help=argparse.SUPPRESS)
     return ap
 
 
@@ -567,6 +699,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.worker:
         return _worker(args.worker)
+    if args.handler_only_worker:
+        return _handler_only_worker(json.loads(args.handler_only_worker))
+    if args.signal_latency:
+        return signal_latency(args)
     t_start = time.perf_counter()
     machine = machine_info()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -624,9 +760,16 @@ def main(argv: list[str] | None = None) -> int:
     search = Search(runner, ref_dir, n_ref, args.keep_renders, args.repeat)
     print("\n" + HEADER, flush=True)
     start = {**preset}
-    cur = search.evaluate(start, "preset")
+    fallback = None
+    if args.without_denoiser:
+        fallback = without_denoiser_search(search, start)
+        args.skip_defaults = True
+    else:
+        cur = search.evaluate(start, "preset")
     samples_grid = [4, 8, 16, 32, 64, 128]
-    if args.no_search:
+    if args.without_denoiser:
+        pass
+    elif args.no_search:
         for text in args.variant:
             v = dict(parse_override(f"cycles.{kv}") for kv in text.split(","))
             search.evaluate({**start, **{k.split(".", 1)[1]: x for k, x in v.items()}}, "variant")
@@ -659,7 +802,7 @@ def main(argv: list[str] | None = None) -> int:
         cur = search.choice(cur, [{"tile_size": t} for t in (256, 2048)], "tile")
         cur = search.choice(cur, [{"threads": t} for t in (1, 2)], "threads")
     tried = [search.tried[c] for c in search.order]
-    ok = [r for r in tried if r["ok"]]
+    ok = [r for r in tried if r["ok"] and (not args.without_denoiser or r["stage"] == "no-denoiser")]
     chosen = min(ok, key=lambda r: r["mean_s_per_view"]) if ok else None
 
     print("\nBlender's default Cycles settings on the same scene and views, then the chosen settings again:",
@@ -671,7 +814,7 @@ def main(argv: list[str] | None = None) -> int:
             search.runner = Runner(args, mesh, runner.base, min(args.defaults_views, n_views))
         dflt_rec = search.evaluate(defaults_cycles, "defaults", extra=True)
         search.runner = keep
-    again = search.evaluate(chosen["cycles"], "chosen", extra=True) if chosen else None
+    again = search.evaluate(chosen["cycles"], "chosen", extra=True) if chosen and not args.without_denoiser else None
 
     total = time.perf_counter() - t_start
     print("\n" + HEADER)
@@ -692,8 +835,19 @@ def main(argv: list[str] | None = None) -> int:
                             f">= {PSNR_MIN_DB} dB; the whole-image PSNR (black background included) is higher",
                "reference": {**ref_info, "dir": str(ref_dir)},
                "blender_defaults_rna": defaults_raw, "configurations": tried, "blender_defaults": dflt_rec,
-               "chosen": chosen, "chosen_again": again, "reference_noise": noise, "total_run_s": round(total, 1)}
-    if chosen:
+               "chosen": chosen, "chosen_again": again, "reference_noise": noise, "total_run_s": round(total, 1),
+               "without_denoiser": fallback}
+    if args.without_denoiser:
+        if fallback and fallback["chosen"]:
+            c = fallback["chosen"]
+            print(f"\nwithout a denoiser (Blender {blender}): the fewest samples keeping {PSNR_MIN_DB:g} dB: "
+                  f"[cycles.without_denoiser] samples = {c['samples']}, adaptive_sampling = "
+                  f"{_toml(c['adaptive_sampling'])}, adaptive_threshold = {_toml(c['adaptive_threshold'])} "
+                  f"(min foreground PSNR {c['min_psnr_fg_db']:.2f} dB, "
+                  f"{c['mean_s_per_view']:.2f} s/view); the preset rendered so: {fallback['preset_check']}")
+        else:
+            print(f"\nwithout a denoiser: no sample count of {WITHOUT_DENOISER_GRID} reached {PSNR_MIN_DB:g} dB")
+    elif chosen:
         # the chosen settings' seconds: the mean of its search run and its run right after the defaults
         chosen_s = (chosen["mean_s_per_view"] + again["mean_s_per_view"]) / 2
         ratio = dflt_rec["mean_s_per_view"] / chosen_s if dflt_rec else float("nan")
@@ -720,5 +874,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # also `blender -b -P benchmarks/render_speed.py -- ARGS` (the --blender workers)
+    sys.exit(main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else None))

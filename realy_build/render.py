@@ -21,6 +21,19 @@ inside) and ``_light.json``; ``views.json`` lists them all; ``crop512/`` holds t
 around the face resampled to 512 x 512 with K adjusted. The folder appears complete or not at
 all: everything is rendered into a hidden sibling folder that is renamed at the end.
 
+Before any Blender work every argument, the config, the mesh with its MTL and textures and the
+output folder are checked: a problem is one line ``realy-render: error: ...`` and exit code 2,
+with nothing written. ``--out`` may be new, empty or an earlier output of this command (marked by
+a ``.realy-output`` file); a folder that holds an input, a file, or anything else is refused.
+SIGTERM (exit 143) or Ctrl-C (130), also in the middle of a Cycles render, removes the staging
+folder at once; one left by a killed process (SIGKILL) is removed by the next run beside it.
+
+A Blender built without OpenImageDenoise (Debian's 3.4) cannot denoise the preset's 4 samples: it
+renders ``cycles.without_denoiser`` instead (the sample count measured to keep the preset's
+quality without denoising), says so in one warning line and records it in views.json
+(``"cycles": {"denoise": false, "denoiser_missing": true, "samples": N, "samples_requested": 4,
+"quality_fallback": ...}``).
+
 Depth comes from Cycles' Z pass in a second, one-sample render of each view with a 0.01 px pixel
 filter, so that every depth value is the surface seen through the pixel centre (the RGB render
 uses the usual 1.5 px filter and many samples).

@@ -129,7 +129,8 @@ def test_views_within_the_angle_limit_and_seeded(james):
 def test_invalid_config_values_name_the_key(override, needle):
     with pytest.raises(InputError) as err:
         load_config("realy", [override])
-    assert needle in str(err.value) and "realy.toml" in str(err.value) and "\n" not in str(err.value)
+    # a value from --set names the --set (since issue 13), one from a file names the file
+    assert needle in str(err.value) and f"--set {override}:" in str(err.value) and "\n" not in str(err.value)
 
 
 def test_unknown_preset_is_named():
@@ -357,7 +358,7 @@ def test_bad_input_one_line_and_no_partial_output(bpy_mod, james_dir, james, tmp
     args = ["--config", "realy", "--out", str(out), "--quiet"] + sum((["--set", o] for o in FAST + SMALL), [])
     needle = None
     if case == "missing mesh":
-        mesh, needle = src / "nope.obj", "nope.obj: file not found"
+        mesh, needle = src / "nope.obj", "subject nope: " + str(src / "nope.obj") + ": mesh not found"
     elif case == "missing texture":
         mesh = _bad_copy(james_dir, src)
         (src / "james.jpg").unlink()

@@ -4,9 +4,11 @@ of one mesh."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -16,11 +18,86 @@ from ..core import exr, png
 from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.mesh import Mesh
-from ..core.obj import material_maps
 from ..render_config import load_config
-from .plan import BACKGROUND_Z, light_setup
+from .plan import BACKGROUND_Z, light_setup, texture_path
 
 log = logging.getLogger(__name__)
+
+__all__ = ["IN_CYCLES", "PENDING_SIGNALS", "PreviewScene", "blender_camera", "cycles_render", "new_scene",
+           "render_depth", "set_camera", "set_lights", "texture_path"]
+
+#: Set while the main thread is inside a Cycles render (``bpy.ops.render.render``): no Python
+#: signal handler can run until the render returns (seconds to minutes), so the command line's
+#: SIGTERM watcher acts for it (see :mod:`realy_build.rendering.cli`).
+IN_CYCLES = threading.Event()
+#: Signals that arrived during a render. Cycles' render engine is Python code that Blender calls:
+#: a signal handler's exception raised there (SIGTERM's ``Terminated``, Ctrl-C's
+#: ``KeyboardInterrupt``) is printed and swallowed by Blender, and the command would go on as if
+#: nothing happened (and exit 0). :func:`cycles_render` records them and raises them again.
+PENDING_SIGNALS: list[int] = []
+_STOP_SIGNALS = ("SIGTERM", "SIGHUP", "SIGINT")
+
+
+def _raise_pending() -> None:
+    if PENDING_SIGNALS:
+        import signal
+
+        from ..core.console import Terminated
+
+        signum = PENDING_SIGNALS[0]
+        PENDING_SIGNALS.clear()
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def _signals_recorded():
+    """While the block runs, the Python handlers of SIGTERM, SIGHUP and SIGINT also record their
+    signal in :data:`PENDING_SIGNALS` (main thread only: elsewhere there are no handlers to wrap)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = []
+    for name in _STOP_SIGNALS:
+        sig = getattr(signal, name, None)
+        handler = signal.getsignal(sig) if sig is not None else None
+        if callable(handler):
+            def record(signum, frame, _handler=handler):
+                PENDING_SIGNALS.append(signum)
+                _handler(signum, frame)
+            signal.signal(sig, record)
+            saved.append((sig, handler))
+    try:
+        yield
+    except BaseException:  # the signal's own exception (or another): nothing is pending any more
+        PENDING_SIGNALS.clear()
+        raise
+    finally:
+        for sig, handler in saved:
+            signal.signal(sig, handler)
+
+
+def cycles_render(bpy, path: str | Path) -> None:
+    """``bpy.ops.render.render(write_still=True)`` to ``path``, marked in :data:`IN_CYCLES`; a
+    signal that arrives meanwhile is raised here when the render returns (see
+    :data:`PENDING_SIGNALS`). A render that wrote no file is an error here, not a missing image
+    later (Blender's own Ctrl-C handler, in the ``blender`` binary, skips writing the image but
+    reports success)."""
+    _raise_pending()
+    bpy.context.scene.render.filepath = str(path)
+    with _signals_recorded():
+        IN_CYCLES.set()
+        try:
+            bpy.ops.render.render(write_still=True)
+        finally:
+            IN_CYCLES.clear()
+    _raise_pending()
+    if not Path(path).is_file():
+        raise RuntimeError(f"Blender rendered but wrote no image {Path(path).name} (was it interrupted, or is the "
+                           "disk full?)")
 
 
 def _bpy():
@@ -36,22 +113,6 @@ def _use_nodes(datablock) -> None:
     """Node trees are on by default from Blender 5.0 (where ``use_nodes`` is deprecated)."""
     if datablock.node_tree is None:
         datablock.use_nodes = True
-
-
-def texture_path(mesh: Mesh, mesh_path: Path, subject: str) -> Path | None:
-    """The diffuse texture of an OBJ's material library (``map_Kd``), or None."""
-    if not mesh.mtllib:
-        return None
-    mtl = mesh_path.parent / mesh.mtllib
-    if not mtl.is_file():
-        raise InputError(f"material library {mesh.mtllib!r} not found", mtl, subject)
-    name = material_maps(mtl).get("map_kd")
-    if name is None:
-        return None
-    tex = mtl.parent / name
-    if not tex.is_file():
-        raise InputError(f"texture {name!r} named in the material library not found", tex, subject)
-    return tex
 
 
 def _material(bpy, name: str, cfg: dict, texture: Path | None, vertex_colors: bool, subject: str):
@@ -178,8 +239,11 @@ def set_lights(bpy, lights: list[dict], old: list):
     return made
 
 
-def _configure(bpy, cfg: dict, warn) -> bool:
-    """Cycles on the CPU with the config's sampler; returns whether denoising is on."""
+def _configure(bpy, cfg: dict, warn) -> dict:
+    """Cycles on the CPU with the config's sampler; returns what the sampler does, for views.json:
+    ``{"denoise": on}``, and when denoising was asked for but this Blender has no OpenImageDenoise
+    (Debian's 3.4), the samples rendered instead (``cycles.without_denoiser``, the count measured to
+    keep the preset's quality without denoising) and a line saying so (also logged as a warning)."""
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     cyc, c = scene.cycles, cfg["cycles"]
@@ -220,6 +284,7 @@ def _configure(bpy, cfg: dict, warn) -> bool:
     bpy.context.view_layer.use_pass_z = True
     denoise = False
     cyc.use_denoising = False
+    record: dict = {"denoise": False}
     if c["denoise"]:
         try:
             cyc.use_denoising = True
@@ -227,8 +292,10 @@ def _configure(bpy, cfg: dict, warn) -> bool:
             denoise = True
         except (TypeError, AttributeError):
             cyc.use_denoising = False
-            warn("this Blender has no OpenImageDenoise: rendering without denoising")
+            record = _without_denoiser(bpy, cyc, c)
+            warn(record["quality_fallback"])
     if denoise:
+        record["denoise"] = True
         cyc.denoising_prefilter = c["denoise_prefilter"]
         cyc.denoising_input_passes = c["denoise_passes"]
         if hasattr(cyc, "denoising_quality"):  # Blender 4.1+
@@ -236,7 +303,23 @@ def _configure(bpy, cfg: dict, warn) -> bool:
         elif c["denoise_quality"] != "HIGH":
             warn(f"this Blender has no denoising quality setting: cycles.denoise_quality = "
                  f"{c['denoise_quality']} ignored (HIGH)")
-    return denoise
+    return record
+
+
+def _without_denoiser(bpy, cyc, c: dict) -> dict:
+    """The sampler of ``cycles.without_denoiser`` (never fewer samples than asked for) and its record."""
+    fb = c["without_denoiser"]
+    samples = max(c["samples"], fb["samples"])
+    cyc.samples = samples
+    cyc.use_adaptive_sampling = fb["adaptive_sampling"]
+    cyc.adaptive_threshold = fb["adaptive_threshold"]
+    adaptive = f"adaptive {fb['adaptive_threshold']:g}" if fb["adaptive_sampling"] else "no adaptive sampling"
+    line = (f"this Blender ({bpy.app.version_string}) has no OpenImageDenoise: rendering {samples} samples "
+            f"({adaptive}) without denoising instead of {c['samples']} denoised, to keep the preset's quality "
+            "(cycles.without_denoiser)")
+    return {"denoise": False, "denoiser_missing": True, "samples": samples, "samples_requested": c["samples"],
+            "adaptive_sampling": fb["adaptive_sampling"], "adaptive_threshold": fb["adaptive_threshold"],
+            "quality_fallback": line}
 
 
 def image_format(scene, fmt: str):
@@ -256,9 +339,8 @@ def render_depth(bpy, scene, path: Path) -> np.ndarray:
     keep = (cyc.samples, cyc.use_adaptive_sampling, cyc.use_denoising, cyc.filter_width)
     cyc.samples, cyc.use_adaptive_sampling, cyc.use_denoising, cyc.filter_width = 1, False, False, 0.01
     image_format(scene, "OPEN_EXR_MULTILAYER")
-    scene.render.filepath = str(path)
     try:
-        bpy.ops.render.render(write_still=True)
+        cycles_render(bpy, path)
     finally:
         cyc.samples, cyc.use_adaptive_sampling, cyc.use_denoising, cyc.filter_width = keep
     channels = exr.read_exr(path)
@@ -271,21 +353,34 @@ def render_depth(bpy, scene, path: Path) -> np.ndarray:
 
 
 def new_scene(bpy, cfg: dict, mesh: Mesh, texture: Path | None, vertex_colors: bool, subject: str, warn):
-    """A fresh Cycles scene with the mesh and a camera: (scene, camera object, denoising on)."""
+    """A fresh Cycles scene with the mesh and a camera: (scene, camera object, the sampler's record
+    of :func:`_configure`)."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    denoise = _configure(bpy, cfg, warn)
+    sampler = _configure(bpy, cfg, warn)
     _add_mesh_object(bpy, "scan", mesh, _material(bpy, "skin", cfg, texture, vertex_colors, subject))
     cam_obj = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
     scene.collection.objects.link(cam_obj)
     scene.camera = cam_obj
-    return scene, cam_obj, denoise
+    return scene, cam_obj, sampler
 
 
 def set_clipping(cam_obj, dist: float, extent: float) -> None:
     """Clip planes around a mesh of size ``extent`` seen from ``dist``."""
     cam_obj.data.clip_start = max(dist - extent * 2, dist * 0.01)
     cam_obj.data.clip_end = dist + extent * 4
+
+
+def _remove_stale_previews(folder: Path) -> None:
+    """Frame folders that killed processes left (``.realy-preview-PID-N`` of a dead PID)."""
+    from ..core.fileio import pid_alive
+
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(folder):
+            parts = entry.name.split("-")
+            if entry.name.startswith(".realy-preview-") and len(parts) == 4 and parts[2].isdigit() \
+                    and int(parts[2]) != os.getpid() and not pid_alive(int(parts[2])):
+                shutil.rmtree(entry.path, ignore_errors=True)
 
 
 class PreviewScene:
@@ -318,7 +413,9 @@ class PreviewScene:
         self.scene["realy_preview"] = self._token
         self._set_extent(mesh)
         self.lights: list = []
-        self._tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f".realy-preview-{os.getpid()}-{id(self)}"
+        tmp_root = Path(os.environ.get("TMPDIR", "/tmp"))
+        _remove_stale_previews(tmp_root)
+        self._tmp = tmp_root / f".realy-preview-{os.getpid()}-{id(self)}"
 
     def _set_extent(self, mesh: Mesh) -> None:
         v = mesh.vertices
@@ -379,9 +476,8 @@ class PreviewScene:
         image_format(scene, "PNG")
         self._tmp.mkdir(parents=True, exist_ok=True)
         path = self._tmp / "frame.png"
-        scene.render.filepath = str(path)
         try:
-            bpy.ops.render.render(write_still=True)
+            cycles_render(bpy, path)
             rgb = self._read_frame(path)
         finally:
             path.unlink(missing_ok=True)

@@ -3,6 +3,7 @@ set), written as one folder that appears complete or not at all."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -13,13 +14,11 @@ import numpy as np
 from .. import provenance
 from ..core import exr, png
 from ..core.camera import CONVENTIONS, Camera
-from ..core.errors import InputError
 from ..core.fileio import staged_dir
-from ..core.mesh import read_mesh
-from ..render_config import load_config
-from .plan import crop_window, plan_views, resample
+from .plan import OWNER, crop_window, plan_views, prepare_render, resample
 from .scene import (
     _bpy,
+    cycles_render,
     emission_material,
     image_format,
     new_scene,
@@ -27,42 +26,40 @@ from .scene import (
     set_camera,
     set_clipping,
     set_lights,
-    texture_path,
 )
 
 log = logging.getLogger(__name__)
 
+#: The staging folders of the renders running in this process: what the command line's SIGTERM
+#: watcher removes when it has to end the process in the middle of a Cycles render.
+ACTIVE_STAGING: list[Path] = []
+
 
 def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | str = "realy", seed: int = 0, *,
-                   subject: str | None = None, markers: list[tuple] | None = None, quiet: bool = False) -> dict:
+                   subject: str | None = None, markers: list[tuple] | None = None, quiet: bool = False,
+                   out_flag: str = "--out") -> dict:
     """Render every view of one mesh in the running Blender session; returns the manifest.
 
-    ``markers``: optional (xyz, radius, rgb) emissive spheres added to the scene (the projection
-    test places them on the surface). The output folder is replaced as a whole, at the end.
+    Everything is checked first, before any Blender work (:func:`~.plan.prepare_render`): a
+    problem is one :class:`~realy_build.core.errors.UsageError` / ``InputError`` line, and nothing
+    is written. ``markers``: optional (xyz, radius, rgb) emissive spheres added to the scene (the
+    projection test places them on the surface). The output folder (marked as this command's with
+    ``.realy-output``) is replaced as a whole, at the end; only an earlier output of this command
+    or an empty folder is ever replaced.
     """
+    job = prepare_render(mesh_path, out_dir, config, seed, subject=subject, out_flag=out_flag)
+    mesh_path, out_dir, cfg, seed, subject, mesh, texture = (job.mesh_path, job.out_dir, job.cfg, job.seed,
+                                                              job.subject, job.mesh, job.texture)
     bpy = _bpy()
-    mesh_path, out_dir = Path(mesh_path), Path(out_dir)
-    subject = subject or mesh_path.stem
-    cfg = load_config(config) if isinstance(config, (str, Path)) else config
 
     def warn(msg):
         log.warning("subject %s: %s", subject, msg)
 
-    if mesh_path.suffix.lower() not in (".obj", ".ply"):
-        raise InputError("unsupported mesh format (OBJ or PLY)", mesh_path, subject)
-    mesh = read_mesh(mesh_path, subject)
-    if mesh.n_vertices == 0 or mesh.n_faces == 0:
-        raise InputError("the mesh is empty", mesh_path, subject)
-    if not np.isfinite(mesh.vertices).all():
-        raise InputError("non-finite vertex coordinates", mesh_path, subject)
-    texture = texture_path(mesh, mesh_path, subject) if mesh_path.suffix.lower() == ".obj" else None
-    if texture is not None and mesh.face_uv is None:
-        raise InputError("the material has a texture but the mesh has no UV coordinates", mesh_path, subject)
     if texture is None and mesh.vertex_colors is None:
         warn("no texture or vertex colours: rendering with a plain skin-like material")
     views = plan_views(mesh, cfg, seed)
 
-    scene, cam_obj, denoise = new_scene(bpy, cfg, mesh, texture, mesh.vertex_colors is not None, subject, warn)
+    scene, cam_obj, sampler = new_scene(bpy, cfg, mesh, texture, mesh.vertex_colors is not None, subject, warn)
     for i, (xyz, radius, rgb) in enumerate(markers or []):
         bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=radius, location=tuple(xyz))
         marker = bpy.context.active_object
@@ -77,10 +74,10 @@ def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | st
     common = {"subject": subject, "mesh": str(mesh_path.resolve()), "config": cfg["name"], "seed": seed,
               "blender": bpy.app.version_string, "units": {"mm_per_unit": mm_per_unit, "depth": "mesh units",
                                                               "scene": "Blender units = mesh units"},
-              "conventions": CONVENTIONS, "cycles": {**cfg["cycles"], "denoise": denoise},
+              "conventions": CONVENTIONS, "cycles": {**cfg["cycles"], **sampler},
               "made_by": provenance()}
     records = []
-    with staged_dir(out_dir) as tmp:  # the folder appears complete or not at all
+    with staged_dir(out_dir, owner=OWNER) as tmp, _staging(tmp):  # the folder appears complete or not at all
         t_all = time.perf_counter()
         size, margin = cfg["output"]["crop_size"], cfg["output"]["crop_margin"]
         crops = []
@@ -90,8 +87,7 @@ def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | st
             lights = set_lights(bpy, view["lights"], lights)
             name = view["name"]
             image_format(scene, "PNG")
-            scene.render.filepath = str(tmp / f"{name}_blender.png")
-            bpy.ops.render.render(write_still=True)
+            cycles_render(bpy, tmp / f"{name}_blender.png")
             # re-encoded without Blender's metadata (render times, dates): identical files per seed
             rgb = png.read_png(tmp / f"{name}_blender.png")
             (tmp / f"{name}_blender.png").unlink()
@@ -112,6 +108,15 @@ def render_subject(mesh_path: str | Path, out_dir: str | Path, config: dict | st
             _write_crops(tmp, tmp / f"crop{size}", records, crops, common)
         (tmp / "views.json").write_text(json.dumps(manifest, indent=1))
     return manifest
+
+
+@contextlib.contextmanager
+def _staging(folder: Path):
+    ACTIVE_STAGING.append(folder)
+    try:
+        yield
+    finally:
+        ACTIVE_STAGING.remove(folder)
 
 
 def _write_view(folder: Path, name: str, cam: Camera, depth: np.ndarray, view: dict | None, common: dict,
