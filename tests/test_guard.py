@@ -282,3 +282,22 @@ def test_an_output_folder_reached_through_a_symbolic_link_is_seen_for_what_it_is
     link.symlink_to(data)
     with pytest.raises(UsageError, match="contains the input"):
         guard.check_output_dir(link, inputs=[data / "scan.obj"])
+
+
+def test_output_names_too_long_for_the_staging_beside_them_are_refused_up_front(tmp_path):
+    for out, words in [(tmp_path / ("x" * 300), "300 bytes long"), (tmp_path / ("y" * 230), "at most 223"),
+                       (tmp_path / "new" / ("z" * 240) / "deeper", "240 bytes long")]:
+        with pytest.raises(UsageError) as err:
+            guard.check_output_dir(out, "--out")
+        assert words in err.value.line() and err.value.line().count("\n") == 0
+    with pytest.raises(UsageError, match="300 bytes long"):
+        guard.check_output_file(tmp_path / ("m" * 296 + ".npz"), "--out")
+    assert guard.check_output_dir(tmp_path / ("w" * 223)) == tmp_path / ("w" * 223)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_output_that_is_a_broken_link_is_named_so(tmp_path):
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "nowhere")
+    with pytest.raises(UsageError, match="broken symbolic link"):
+        guard.check_output_dir(link)

@@ -227,13 +227,45 @@ def _inputs_inside(out: Path, inputs: Iterable[str | Path | None]) -> Path | Non
             or next((p for p in paths if any(o in p.parents for o in outs)), None))
 
 
+#: Bytes an output's name must leave free for the staging and temporary names made beside it
+#: (``.NAME.partial-PID``, ``.NAME.part-PID.XXXXXXXX``).
+STAGING_RESERVE = 32
+
+
+def _check_name_lengths(res: Path, flag: str, shown) -> None:
+    """Every component of ``res`` that does not exist yet fits a file name, with room for the
+    staging names made beside it; the whole path fits the system's limit."""
+    try:
+        path_max = os.pathconf("/", "PC_PATH_MAX")
+    except (OSError, ValueError, AttributeError):
+        path_max = 4096
+    if len(os.fsencode(str(res))) + STAGING_RESERVE >= path_max:
+        raise UsageError(f"{flag} is a path of {len(os.fsencode(str(res)))} bytes; paths take at most "
+                         f"{path_max - STAGING_RESERVE - 1} here", shown)
+    for part in [res, *res.parents]:
+        if os.path.lexists(part):
+            break
+        size = len(os.fsencode(part.name))
+        if size + STAGING_RESERVE > NAME_MAX:
+            raise UsageError(f"{flag}: the name {part.name[:40]!r}... is {size} bytes long; a file or folder name "
+                             f"takes at most {NAME_MAX - STAGING_RESERVE} here", shown)
+
+
+def _not_a_folder(res: Path, flag: str, shown) -> None:
+    if os.path.islink(res) and not os.path.exists(res):
+        raise UsageError(f"{flag} is a broken symbolic link (to {os.readlink(res)})", shown)
+    raise UsageError(f"{flag} exists and is a file, not a folder", shown)
+
+
 def check_output_dir(out: str | Path, flag: str = "--out", inputs: Iterable[str | Path | None] = (),
                      probe: bool = True) -> Path:
     """Refuse, before any work, an output folder that is an existing file, that equals or contains
-    one of ``inputs``, or that cannot be created or written. Returns ``out`` unchanged."""
+    one of ``inputs``, whose name is too long, or that cannot be created or written. Returns
+    ``out`` unchanged."""
     res = _resolved(out)
     if os.path.lexists(res) and not res.is_dir():
-        raise UsageError(f"{flag} exists and is a file, not a folder", out)
+        _not_a_folder(res, flag, out)
+    _check_name_lengths(res, flag, out)
     held = _inputs_inside(res, inputs)
     if held is not None:
         what = "is" if held in (res, Path(os.path.realpath(res))) else "contains"
@@ -250,6 +282,7 @@ def check_output_file(path: str | Path, flag: str = "--out", inputs: Iterable[st
     """Refuse, before any work, an output file that is a folder, that is one of ``inputs``, or
     whose folder cannot be created or written. Returns ``path`` unchanged."""
     res = _resolved(path)
+    _check_name_lengths(res, flag, path)
     if res.is_dir():
         raise UsageError(f"{flag} is a folder; a file name is expected", path)
     if os.path.lexists(res) and not res.is_file():
