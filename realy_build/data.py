@@ -263,7 +263,7 @@ def load_template(name_or_path: str | Path, realy_data: str | Path | None = None
     if key == "hifi3d":
         if realy_data is None:
             raise InputError("the hifi3d template needs REALY's public data folder (HIFI3D.obj, HIFI3D.txt): "
-                             "pass realy_data=<REALY repo>/data")
+                             "give it with --realy-data <REALY repo>/data (realy_data= in Python)")
         folder = check_input_dir(realy_data, "REALY's data folder (--realy-data)", usage=False)
         mesh = read_obj(check_input_file(folder / "HIFI3D.obj", "REALY's template mesh"))
         pts, kdef = _read_template_keypoints(mesh, folder / "HIFI3D.txt")
