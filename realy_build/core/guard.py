@@ -127,13 +127,13 @@ def number_type(*, integer: bool = False, **limits):
 
 # ----------------------------------------------------------------------------------------- inputs
 
-def _stat(path: Path, what: str, subject, cls) -> os.stat_result:
+def _stat(path: Path, what: str, subject, cls, missing: str | None = None) -> os.stat_result:
     try:
         return os.stat(path)
     except FileNotFoundError:
         if os.path.islink(path):
             raise cls(f"{what} is a broken symbolic link", path, subject) from None
-        raise cls(f"{what} not found", path, subject) from None
+        raise cls(missing or f"{what} not found", path, subject) from None
     except OSError as exc:
         if exc.errno == errno.ELOOP:
             raise cls(f"{what} is a symbolic link loop", path, subject) from None
@@ -153,12 +153,13 @@ def _kind(mode: int) -> str:
 
 
 def check_input_file(path: str | Path, what: str = "file", subject: str | None = None,
-                     usage: bool = False) -> Path:
+                     usage: bool = False, missing: str | None = None) -> Path:
     """``path`` when it is a readable regular file; else one line saying what it is instead (a
-    folder, a FIFO, a link loop, missing, unreadable). Never opens it, so a FIFO cannot hang."""
+    folder, a FIFO, a link loop, missing, unreadable). Never opens it, so a FIFO cannot hang.
+    ``missing``: the problem to say when it does not exist (default ``WHAT not found``)."""
     path = Path(path)
     cls = UsageError if usage else InputError
-    st = _stat(path, what, subject, cls)
+    st = _stat(path, what, subject, cls, missing)
     if stat.S_ISDIR(st.st_mode):
         raise cls(f"{what} is a folder, not a file", path, subject)
     if not stat.S_ISREG(st.st_mode):

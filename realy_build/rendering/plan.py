@@ -52,26 +52,16 @@ def _material_files(mesh: Mesh, mesh_path: Path, subject: str | None) -> tuple[l
     """(the MTL and every image its ``map_*`` lines name that exists, the ``map_Kd`` texture)."""
     if not mesh.mtllib:
         return [], None
-    mtl = mesh_path.parent / mesh.mtllib
-    try:
-        check_input_file(mtl, "material library", subject)
-    except InputError as exc:
-        if "not found" in exc.problem:
-            raise InputError(f"material library {mesh.mtllib!r} not found", mtl, subject) from None
-        raise
+    mtl = check_input_file(mesh_path.parent / mesh.mtllib, "material library", subject,
+                           missing=f"material library {mesh.mtllib!r} not found")
     maps = material_maps(mtl)
     files = [mtl] + [mtl.parent / name for kind, name in maps.items() if kind != "map_kd"
                      and os.path.isfile(mtl.parent / name)]
     name = maps.get("map_kd")
     if name is None:
         return files, None
-    tex = mtl.parent / name
-    try:
-        check_input_file(tex, "texture", subject)
-    except InputError as exc:
-        if "not found" in exc.problem:
-            raise InputError(f"texture {name!r} named in the material library not found", tex, subject) from None
-        raise
+    tex = check_input_file(mtl.parent / name, "texture", subject,
+                           missing=f"texture {name!r} named in the material library not found")
     return files + [tex], tex
 
 
@@ -113,10 +103,7 @@ def check_output(out_dir: Path, inputs: list[Path], flag: str = "--out") -> None
     """Refuse, before any work, an output folder that is a file, that equals or contains one of
     the inputs (also through symbolic links), that cannot be written, or that holds anything but an
     earlier output of this command (replacing it would delete that)."""
-    check_output_dir(out_dir, flag, inputs=inputs)
-    real = Path(os.path.realpath(out_dir))
-    real_inputs = [Path(os.path.realpath(p)) for p in inputs]
-    check_output_dir(real, flag, inputs=real_inputs, probe=False)
+    check_output_dir(out_dir, flag, inputs=inputs)  # symbolic links followed too
     problem = replaceable_problem(out_dir, OWNER)
     if problem is not None and is_previous_output(out_dir):
         (out_dir / OUTPUT_MARKER).write_text(OWNER + "\n", encoding="utf-8")  # an output of an earlier version
@@ -141,11 +128,7 @@ def prepare_render(mesh_path: str | Path, out_dir: str | Path, config: dict | st
     if mesh_path.suffix.lower() not in (".obj", ".ply"):
         raise InputError(f"unsupported mesh format {mesh_path.suffix or '(no extension)'!r}: OBJ or PLY",
                          mesh_path, subject)
-    mesh = read_mesh(mesh_path, subject)
-    if mesh.n_vertices == 0 or mesh.n_faces == 0:
-        raise InputError("the mesh is empty (no vertices or no faces)", mesh_path, subject)
-    if not np.isfinite(mesh.vertices).all():
-        raise InputError("non-finite vertex coordinates", mesh_path, subject)
+    mesh = read_mesh(mesh_path, subject)  # refuses no vertices, no faces, NaN or infinite coordinates
     if not float(np.ptp(mesh.vertices[np.unique(mesh.faces)], axis=0).max()) > 0:
         raise InputError("the mesh has no extent: every face's vertices are at one point", mesh_path, subject)
     files, texture = ([], None)
