@@ -33,15 +33,6 @@ EXIT_INPUT_ERROR = 2
 
 # ------------------------------------------------------------------------------ argument types
 
-def path_arg(text: str) -> Path:
-    """An argparse ``type=`` for a path: not empty (an unset shell variable) and without NUL bytes."""
-    if text == "":
-        raise argparse.ArgumentTypeError("is empty (an unset shell variable?); give a path")
-    if "\0" in text:
-        raise argparse.ArgumentTypeError("contains a NUL byte")
-    return Path(text)
-
-
 def _absolute(path: str | Path) -> Path:
     """``path`` absolute, with symbolic links resolved (an output folder given through a link is
     the folder it points to)."""
@@ -101,14 +92,14 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--template", default="hifi3d",
                    help="'hifi3d' (REALY's template, needs --realy-data), 'menpo3d' (fetched from PyPI into a "
                         "cache) or a path to an OBJ/PLY template (default: %(default)s)")
-    p.add_argument("--template-keypoints", type=path_arg, metavar="FILE",
+    p.add_argument("--template-keypoints", type=guard.path_type, metavar="FILE",
                    help="keypoints of the template: REALY barycentric JSON, vertex indices, or x y z rows "
                         "(default: the template's own)")
-    p.add_argument("--realy-data", type=path_arg, metavar="DIR",
+    p.add_argument("--realy-data", type=guard.path_type, metavar="DIR",
                    help="REALY's public data/ folder (HIFI3D.obj, HIFI3D.txt), for --template hifi3d")
-    p.add_argument("--masks", type=path_arg, metavar="DIR",
+    p.add_argument("--masks", type=guard.path_type, metavar="DIR",
                    help="template region masks written by the masks stage (default: generate them)")
-    p.add_argument("--out", type=path_arg, required=True, metavar="ROOT", help="benchmark folder to write")
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="ROOT", help="benchmark folder to write")
     p.add_argument("-n", "--subjects", type=guard.number_type(integer=True, minimum=1, maximum=MAX_SUBJECTS),
                    default=10, metavar="N", help="number of subjects (default: %(default)s)")
     p.add_argument("--seed", type=guard.number_type(integer=True, minimum=0), default=0, metavar="S",
@@ -122,7 +113,7 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
                    default=d.density, metavar="D",
                    help="split each face edge into D segments: ~D^2 x the template's face vertices "
                         "(default: %(default)s, about 9x)")
-    p.add_argument("--predictions", type=path_arg, metavar="DIR",
+    p.add_argument("--predictions", type=guard.path_type, metavar="DIR",
                    help="also write sample predictions <id>.obj (S_L with a smooth ~1.5 mm error, in the "
                         "template topology, each in a random frame) into DIR, for a demo evaluation")
     p.add_argument("--prediction-kind", choices=("perturbed", "mean", "exact"), default="perturbed",
@@ -227,10 +218,11 @@ wrap succeeded. Exit code 3 when flagged, 2 for an unusable argument or input.
 def _add_template_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--template", default="hifi3d",
                    help="'hifi3d' (needs --realy-data), 'menpo3d' or a template OBJ/PLY (default: %(default)s)")
-    p.add_argument("--template-keypoints", type=path_arg, metavar="FILE",
+    p.add_argument("--template-keypoints", type=guard.path_type, metavar="FILE",
                    help="the template's keypoints: REALY barycentric JSON or vertex indices (default: its own)")
-    p.add_argument("--realy-data", type=path_arg, metavar="DIR", help="REALY's public data/ folder, for 'hifi3d'")
-    p.add_argument("--template-masks", type=path_arg, metavar="DIR",
+    p.add_argument("--realy-data", type=guard.path_type, metavar="DIR",
+                   help="REALY's public data/ folder, for 'hifi3d'")
+    p.add_argument("--template-masks", type=guard.path_type, metavar="DIR",
                    help="the template's region masks (default: generated from its keypoints)")
 
 
@@ -242,11 +234,11 @@ def add_wrap_arguments(p: argparse.ArgumentParser) -> None:
     from .wrap import WrapOptions
 
     d = WrapOptions()
-    p.add_argument("--scan", type=path_arg, required=True, help="the aligned scan S_H (OBJ or PLY)")
+    p.add_argument("--scan", type=guard.path_type, required=True, help="the aligned scan S_H (OBJ or PLY)")
     _add_template_arguments(p)
-    p.add_argument("--scan-landmarks", type=path_arg, required=True, metavar="FILE",
+    p.add_argument("--scan-landmarks", type=guard.path_type, required=True, metavar="FILE",
                    help="3D landmarks on the scan, one 'x y z' row per template keypoint")
-    p.add_argument("--out", type=path_arg, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="DIR", help="output folder")
     p.add_argument("--subject", default=None,
                    help="subject id for messages and the report, a plain name (default: the scan's file name)")
     p.add_argument("--mm-per-unit", type=guard.number_type(minimum=0.0, min_open=True), default=d.mm_per_unit,
@@ -344,17 +336,17 @@ def add_align_arguments(p: argparse.ArgumentParser) -> None:
 
     d = AlignSettings()  # the defaults live in the settings dataclass
     positive = guard.number_type(minimum=0.0, min_open=True)
-    p.add_argument("--scan", type=path_arg, required=True, nargs="+", metavar="SCAN",
+    p.add_argument("--scan", type=guard.path_type, required=True, nargs="+", metavar="SCAN",
                    help="raw scan(s): OBJ with MTL + texture (or PLY with vertex colours; any mesh with --shaded)")
     _add_template_arguments(p)
     p.set_defaults(template="menpo3d")
-    p.add_argument("--out", type=path_arg, required=True, metavar="DIR", help="output folder")
-    p.add_argument("--init-landmarks", type=path_arg, metavar="FILE",
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--init-landmarks", type=guard.path_type, metavar="FILE",
                    help="the scan's own 3D landmarks for the start ('x y z' rows or .ljson; 68 iBUG or the "
                         "template's keypoint count); with several scans, FILE may contain {subject}")
     p.add_argument("--detector", choices=("mediapipe", "dlib"), default=d.detector,
                    help="2D landmark detector (default: %(default)s)")
-    p.add_argument("--calibration", type=path_arg, metavar="FILE",
+    p.add_argument("--calibration", type=guard.path_type, metavar="FILE",
                    help="MediaPipe-to-template mapping (JSON faces/bary or one vertex index per line) instead of "
                         "the automatic calibration")
     p.add_argument("--shaded", action="store_true", help="render without the texture (plain skin shading)")
@@ -493,11 +485,11 @@ A subject's files are replaced only when an earlier run of this command wrote th
 
 
 def add_masks_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scan", type=path_arg, required=True, help="the aligned scan S_H")
-    p.add_argument("--retopo", type=path_arg, required=True, help="S_L from the wrap stage (template topology)")
+    p.add_argument("--scan", type=guard.path_type, required=True, help="the aligned scan S_H")
+    p.add_argument("--retopo", type=guard.path_type, required=True, help="S_L from the wrap stage (template topology)")
     _add_template_arguments(p)
     p.add_argument("--subject", required=True, help="subject id, a plain name (names the output files)")
-    p.add_argument("--out", type=path_arg, required=True, metavar="ROOT", help="benchmark root folder")
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="ROOT", help="benchmark root folder")
 
 
 def run_masks(args: argparse.Namespace) -> int:

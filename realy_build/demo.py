@@ -50,18 +50,11 @@ STOPPED = (130, 143)
 MAX_WORKERS = 256
 
 
-def _path(text: str) -> Path:
-    if text == "" or "\0" in text:
-        raise argparse.ArgumentTypeError("is empty (an unset shell variable?); give a path" if text == "" else
-                                         "contains a NUL byte")
-    return Path(text)
-
-
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     from .synth.options import MAX_DENSITY, MAX_SUBJECTS
 
-    p.add_argument("--out", type=_path, default=Path("out/demo"), help="output folder (default: %(default)s)")
-    p.add_argument("--realy-data", type=_path, metavar="DIR", default=None,
+    p.add_argument("--out", type=guard.path_type, default=Path("out/demo"), help="output folder (default: %(default)s)")
+    p.add_argument("--realy-data", type=guard.path_type, metavar="DIR", default=None,
                    help="REALY's public data/ folder: use the HIFI3D template (default: $REALY_DATA, else menpo3d)")
     p.add_argument("-n", "--subjects", type=guard.number_type(integer=True, minimum=1, maximum=MAX_SUBJECTS), default=3,
                    metavar="N", help="subjects (default: %(default)s)")

@@ -125,6 +125,17 @@ def number_type(*, integer: bool = False, **limits):
     return parse
 
 
+def path_type(text: str) -> Path:
+    """An argparse ``type=`` for a path: not empty (an unset shell variable) and without NUL bytes."""
+    import argparse
+
+    if text == "":
+        raise argparse.ArgumentTypeError("is empty (an unset shell variable?); give a path")
+    if "\0" in text:
+        raise argparse.ArgumentTypeError("contains a NUL byte")
+    return Path(text)
+
+
 # ----------------------------------------------------------------------------------------- inputs
 
 def _stat(path: Path, what: str, subject, cls, missing: str | None = None) -> os.stat_result:
