@@ -84,18 +84,6 @@ def _run(args) -> int:
     return 0
 
 
-def _remove_staging(attempts: int = 50) -> None:
-    """Remove the staging folders of the renders in progress, from another thread than the one
-    rendering: Blender may be saving an image into one meanwhile (a file that appears while
-    ``rmtree`` runs makes its last ``rmdir`` fail), so try again until they are gone (<= 0.5 s)."""
-    for _ in range(attempts):
-        for folder in list(ACTIVE_STAGING):
-            shutil.rmtree(folder, ignore_errors=True)
-        if not any(os.path.lexists(folder) for folder in list(ACTIVE_STAGING)):
-            return
-        time.sleep(0.01)
-
-
 @contextlib.contextmanager
 def exit_promptly_during_render(prog: str):
     """End the process at once on SIGTERM, SIGHUP or SIGINT that arrives while Cycles renders.
@@ -133,7 +121,8 @@ def exit_promptly_during_render(prog: str):
         record_stop(signum)  # raised again by cycles_render if Blender swallows the handler's
         while not done.is_set():
             if IN_CYCLES.is_set():
-                _remove_staging()
+                for folder in list(ACTIVE_STAGING):
+                    shutil.rmtree(folder, ignore_errors=True)
                 with contextlib.suppress(Exception):
                     sys.stderr.write(f"{prog}: stopped by signal {signum} during a render; nothing half-written "
                                      "was kept\n")
