@@ -114,13 +114,6 @@ def handle_termination() -> dict:
     return {sig: signal.signal(sig, _stop_here) for sig in STOP_SIGNALS}
 
 
-def record_stop(signum: int) -> None:
-    """Remember a stop signal seen outside the Python handler (a thread woken by it), for
-    :func:`check_stop`."""
-    if signum not in _STOPPED:
-        _STOPPED.append(signum)
-
-
 def check_stop() -> None:
     """Raise the stop a signal asked for, if one came (and was swallowed on the way): call between
     subjects and before outputs are moved into place."""
@@ -323,5 +316,4 @@ def run_command(prog: str, body, input_error_code: int = 2) -> int:
         return 1
     finally:
         _CONTEXT.clear()
-        _STOPPED.clear()  # the command's stops end with it (a caller running it in-process goes on)
         restore_handlers(handlers)

@@ -25,11 +25,11 @@ import threading
 import time
 from pathlib import Path
 
-from ..core.console import Parser, logging_as, record_stop, run_command
+from ..core.console import Parser, logging_as, run_command
 from ..core.guard import number_type
 from ..render_config import load_config
 from .plan import MAX_SEED
-from .scene import IN_CYCLES
+from .scene import IN_CYCLES, PENDING_SIGNALS
 from .views import ACTIVE_STAGING, render_subject
 
 log = logging.getLogger(__name__)
@@ -92,8 +92,8 @@ def exit_promptly_during_render(prog: str):
     ``bpy.ops.render.render`` it gets no chance until the render returns, and then the exception
     is raised inside Cycles' own Python render callback, where Blender prints and swallows it (the
     command would go on and exit 0). A thread woken by the signal (``signal.set_wakeup_fd``)
-    records it (:func:`~realy_build.core.console.record_stop`, raised again by ``cycles_render``)
-    and watches :data:`~.scene.IN_CYCLES`: while the main thread is inside Cycles, it removes the staging
+    records it (:data:`~.scene.PENDING_SIGNALS`, raised again by ``cycles_render``) and watches
+    :data:`~.scene.IN_CYCLES`: while the main thread is inside Cycles, it removes the staging
     folders of the renders in progress (:data:`~.views.ACTIVE_STAGING`), says so in one line and
     exits with 128 + the signal number. Otherwise the Python handler
     (:func:`~realy_build.core.console.run_command`'s) unwinds as usual.
@@ -118,7 +118,7 @@ def exit_promptly_during_render(prog: str):
     done = threading.Event()
 
     def act(signum: int) -> None:
-        record_stop(signum)  # raised again by cycles_render if Blender swallows the handler's
+        PENDING_SIGNALS.append(signum)  # raised again by cycles_render if Blender swallows the handler's
         while not done.is_set():
             if IN_CYCLES.is_set():
                 for folder in list(ACTIVE_STAGING):
@@ -149,6 +149,7 @@ def exit_promptly_during_render(prog: str):
         yield
     finally:
         done.set()
+        PENDING_SIGNALS.clear()
         signal.set_wakeup_fd(previous)
         with contextlib.suppress(OSError):
             wsock.send(b"\0")  # wake the thread so that it sees `done`

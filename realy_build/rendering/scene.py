@@ -16,7 +16,6 @@ import numpy as np
 
 from ..core import exr, png
 from ..core.camera import Camera
-from ..core.console import check_stop
 from ..core.errors import InputError
 from ..core.mesh import Mesh
 from ..render_config import load_config
@@ -24,30 +23,78 @@ from .plan import BACKGROUND_Z, light_setup, texture_path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["IN_CYCLES", "PreviewScene", "blender_camera", "cycles_render", "new_scene",
+__all__ = ["IN_CYCLES", "PENDING_SIGNALS", "PreviewScene", "blender_camera", "cycles_render", "new_scene",
            "render_depth", "set_camera", "set_lights", "texture_path"]
 
 #: Set while the main thread is inside a Cycles render (``bpy.ops.render.render``): no Python
 #: signal handler can run until the render returns (seconds to minutes), so the command line's
 #: SIGTERM watcher acts for it (see :mod:`realy_build.rendering.cli`).
 IN_CYCLES = threading.Event()
-def cycles_render(bpy, path: str | Path) -> None:
-    """``bpy.ops.render.render(write_still=True)`` to ``path``, marked in :data:`IN_CYCLES`. A stop
-    signal that arrives meanwhile is raised here when the render returns: Cycles' render engine is
-    Python code that Blender calls, and a signal handler's exception raised there is printed and
-    swallowed by Blender (the command would go on and exit 0); the handlers of
-    :func:`~realy_build.core.console.run_command` remember the signal, and
-    :func:`~realy_build.core.console.check_stop` raises it again. A render that wrote no file is an
-    error here, not a missing image later (Blender's own Ctrl-C handler, in the ``blender`` binary,
-    skips writing the image but reports success)."""
-    check_stop()
-    bpy.context.scene.render.filepath = str(path)
-    IN_CYCLES.set()
+#: Signals that arrived during a render. Cycles' render engine is Python code that Blender calls:
+#: a signal handler's exception raised there (SIGTERM's ``Terminated``, Ctrl-C's
+#: ``KeyboardInterrupt``) is printed and swallowed by Blender, and the command would go on as if
+#: nothing happened (and exit 0). :func:`cycles_render` records them and raises them again.
+PENDING_SIGNALS: list[int] = []
+_STOP_SIGNALS = ("SIGTERM", "SIGHUP", "SIGINT")
+
+
+def _raise_pending() -> None:
+    if PENDING_SIGNALS:
+        import signal
+
+        from ..core.console import Terminated
+
+        signum = PENDING_SIGNALS[0]
+        PENDING_SIGNALS.clear()
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def _signals_recorded():
+    """While the block runs, the Python handlers of SIGTERM, SIGHUP and SIGINT also record their
+    signal in :data:`PENDING_SIGNALS` (main thread only: elsewhere there are no handlers to wrap)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = []
+    for name in _STOP_SIGNALS:
+        sig = getattr(signal, name, None)
+        handler = signal.getsignal(sig) if sig is not None else None
+        if callable(handler):
+            def record(signum, frame, _handler=handler):
+                PENDING_SIGNALS.append(signum)
+                _handler(signum, frame)
+            signal.signal(sig, record)
+            saved.append((sig, handler))
     try:
-        bpy.ops.render.render(write_still=True)
+        yield
+    except BaseException:  # the signal's own exception (or another): nothing is pending any more
+        PENDING_SIGNALS.clear()
+        raise
     finally:
-        IN_CYCLES.clear()
-    check_stop()
+        for sig, handler in saved:
+            signal.signal(sig, handler)
+
+
+def cycles_render(bpy, path: str | Path) -> None:
+    """``bpy.ops.render.render(write_still=True)`` to ``path``, marked in :data:`IN_CYCLES`; a
+    signal that arrives meanwhile is raised here when the render returns (see
+    :data:`PENDING_SIGNALS`). A render that wrote no file is an error here, not a missing image
+    later (Blender's own Ctrl-C handler, in the ``blender`` binary, skips writing the image but
+    reports success)."""
+    _raise_pending()
+    bpy.context.scene.render.filepath = str(path)
+    with _signals_recorded():
+        IN_CYCLES.set()
+        try:
+            bpy.ops.render.render(write_still=True)
+        finally:
+            IN_CYCLES.clear()
+    _raise_pending()
     if not Path(path).is_file():
         raise RuntimeError(f"Blender rendered but wrote no image {Path(path).name} (was it interrupted, or is the "
                            "disk full?)")
