@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from realy_build import provenance
+from realy_build.core.colormap import error_colors_u8
 from realy_build.core.errors import printable
 from realy_build.core.fileio import atomic_path, write_text_atomic
 from realy_build.core.mesh import Mesh
@@ -133,11 +134,9 @@ def results_csv(records: list[SubjectRecord]) -> str:
 
 
 def error_colors(err_mm: np.ndarray, max_mm: float = ERROR_MAP_MAX_MM) -> np.ndarray:
-    """uint8 RGB per vertex: 0 mm blue through red at ``max_mm`` (matplotlib 'jet')."""
-    from matplotlib import colormaps
-
-    t = np.clip(np.asarray(err_mm) / max_mm, 0.0, 1.0)
-    return (colormaps["jet"](t)[:, :3] * 255).round().astype(np.uint8)
+    """uint8 RGB per vertex: 0 mm blue through red at ``max_mm`` ('jet', the colour map the Blender
+    add-on's heat-map uses: :mod:`realy_build.core.colormap`)."""
+    return error_colors_u8(err_mm, max_mm)
 
 
 def write_error_map(path: Path, region: Mesh, err_mm: np.ndarray) -> None:

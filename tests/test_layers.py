@@ -33,7 +33,7 @@ LAYERS: dict[str, int | str] = {
     "realy_build.core": FILES,
     **{f"realy_build.core.{m}": FILES for m in (
         "errors", "fileio", "mesh", "obj", "ply", "keypoints", "camera", "exr", "png", "transforms", "layout",
-        "face", "console", "guard", "scales")},
+        "face", "console", "guard", "scales", "maskfiles", "colormap")},
     "realy_build.render_config": FILES,
     "realy_build.rendering.plan": FILES,
     **{f"realy_build.core.{m}": CORE for m in ("geometry", "nicp", "sparse_solve", "figure")},

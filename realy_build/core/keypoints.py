@@ -382,3 +382,60 @@ def read_ljson(path: str | Path, subject: str | None = None) -> np.ndarray:
     if problem:
         raise InputError(problem, path, subject)
     return pts
+
+
+# ------------------------------------------------------------------------------ names and writers
+
+def _ibug_names() -> list[str]:
+    """iBUG-68 point names. "right"/"left" are the subject's own sides (iBUG 36 is the right eye's
+    outer corner, on the left of a frontal image)."""
+    names = [f"jaw {i}" for i in range(17)]
+    names += [f"right brow {i}" for i in range(5)] + [f"left brow {i}" for i in range(5)]
+    names += [f"nose bridge {i}" for i in range(4)] + [f"nose base {i}" for i in range(5)]
+    names += [f"right eye {i}" for i in range(6)] + [f"left eye {i}" for i in range(6)]
+    names += [f"outer lip {i}" for i in range(12)] + [f"inner lip {i}" for i in range(8)]
+    return names
+
+
+#: REALY's 17 points after iBUG-68 (68..84), named by where they lie on the REALY templates
+#: (measured in the face frame of HIFI3D, BFM09 and FLAME, which agree).
+REALY_EXTRA_NAMES: tuple[str, ...] = (
+    "right below eye", "left below eye", "right beside nose", "left beside nose",
+    "right beside mouth", "left beside mouth", "right cheekbone", "left cheekbone",
+    "right mid cheek", "left mid cheek", "right chin", "chin centre", "left chin",
+    "right upper jaw side", "left upper jaw side", "right lower jaw side", "left lower jaw side",
+)
+#: Slot names: iBUG-68 then REALY's extras, each prefixed with its 0-based index.
+KEYPOINT_NAMES: tuple[str, ...] = tuple(f"{i:02d} {n}" for i, n in enumerate([*_ibug_names(), *REALY_EXTRA_NAMES]))
+
+
+def _mirror_pairs() -> tuple[int, ...]:
+    pairs = [(i, 16 - i) for i in range(8)] + [(17 + i, 26 - i) for i in range(5)]
+    pairs += [(31, 35), (32, 34), (36, 45), (37, 44), (38, 43), (39, 42), (40, 47), (41, 46)]
+    pairs += [(48, 54), (49, 53), (50, 52), (55, 59), (56, 58), (60, 64), (61, 63), (65, 67)]
+    pairs += [(68, 69), (70, 71), (72, 73), (74, 75), (76, 77), (78, 80), (81, 82), (83, 84)]
+    out = list(range(N_REALY))
+    for a, b in pairs:
+        out[a], out[b] = b, a
+    return tuple(out)
+
+
+#: ``MIRROR[k]``: the keypoint on the other side of the face (itself on the midline). Measured by
+#: reflecting the keypoints of HIFI3D, BFM09 and FLAME in their face frame (all three agree).
+MIRROR: tuple[int, ...] = _mirror_pairs()
+
+
+def format_barycentric(kp: BarycentricKeypoints) -> str:
+    """A REALY barycentric file's text: ``[[triangle, b1, b2], ...]``, weights as shortest exact reprs."""
+    rows = (f"[{int(t)}, {float(w[0])!r}, {float(w[1])!r}]" for t, w in zip(kp.triangles, kp.weights))
+    return "[" + ",\n ".join(rows) + "]\n"
+
+
+def format_vertex_indices(indices: np.ndarray) -> str:
+    """A vertex-index keypoint file: one 0-based index per line."""
+    return "".join(f"{int(i)}\n" for i in np.asarray(indices).ravel())
+
+
+def format_points(points: np.ndarray) -> str:
+    """``x y z`` rows, each coordinate the shortest text that reads back to the same float64."""
+    return "".join(" ".join(repr(float(x)) for x in p) + "\n" for p in np.asarray(points, dtype=np.float64))

@@ -1,0 +1,9 @@
+"""(being written)"""
+
+
+def register():
+    pass
+
+
+def unregister():
+    pass
