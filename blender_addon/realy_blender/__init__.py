@@ -17,19 +17,7 @@ bl_info = {
     "category": "Import-Export",
 }
 
-from . import (  # noqa: E402
-    camera_ops,
-    draw,
-    errormap_ops,
-    import_ops,
-    keypoint_ops,
-    mask_ops,
-    pick,
-    prefs,
-    props,
-    stage_ops,
-    ui,
-)
+from . import camera_ops, draw, errormap_ops, import_ops, keypoint_ops, mask_ops, pick, prefs, props, stage_ops, ui  # noqa: E402
 
 _MODULES = (prefs, props, import_ops, keypoint_ops, pick, mask_ops, errormap_ops, camera_ops, stage_ops, ui, draw)
 

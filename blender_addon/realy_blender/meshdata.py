@@ -111,7 +111,8 @@ def check_topology(obj, doing: str) -> tuple[np.ndarray, np.ndarray]:
         if len(V) != rec_v or len(T) != rec_t or faces_hash(T) != obj["realy_faces_hash"]:
             raise InputError(f"cannot {doing}: the mesh's topology changed since it was imported "
                              f"({rec_v} vertices and {rec_t} triangles then, {len(V)} and {len(T)} now, or "
-                             "its faces were reordered); re-import it, or undo the edit", obj.get("realy_source") or None)
+                             "its faces were reordered); re-import it, or undo the edit",
+                             obj.get("realy_source") or None)
     return V, T
 
 

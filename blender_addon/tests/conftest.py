@@ -24,6 +24,8 @@ ADDON = "realy_blender"
 ROOT = ADDON_PARENT.parent
 ANCHORS = ROOT.parent / "shared" / "anchors"
 REALY_DATA = ANCHORS / "realy_data"
+if str(ADDON_PARENT) not in sys.path:  # tests import the add-on's own copy: realy_blender.realy_build
+    sys.path.append(str(ADDON_PARENT))
 
 
 def anchor(*parts) -> Path:
@@ -39,8 +41,6 @@ def anchor(*parts) -> Path:
 def addon():
     import addon_utils
 
-    if str(ADDON_PARENT) not in sys.path:
-        sys.path.append(str(ADDON_PARENT))
     mod = addon_utils.enable(ADDON, default_set=True, handle_error=None)
     assert mod is not None, "the add-on did not enable"
     yield mod
@@ -53,9 +53,28 @@ def empty_scene(addon):
     yield
 
 
-@pytest.fixture
-def core(addon):
-    """The add-on's own copy of the suite's numpy-only modules (``realy_blender.realy_build``)."""
-    import importlib
+def active():
+    return bpy.context.view_layer.objects.active
 
-    return importlib.import_module(f"{ADDON}.realy_build")
+
+def import_template(name: str = "HIFI3D"):
+    """A REALY template imported through the add-on, and its keypoint file."""
+    obj_path = anchor("realy_data", f"{name}.obj")
+    assert bpy.ops.realy.import_mesh(filepath=str(obj_path)) == {"FINISHED"}
+    return active(), anchor("realy_data", f"{name}.txt")
+
+
+def scene_state() -> dict:
+    """Everything an operator might change: objects, their ID properties, groups and attributes."""
+    out = {}
+    for obj in bpy.data.objects:
+        keys = {k: (list(obj[k]) if hasattr(obj[k], "__len__") and not isinstance(obj[k], str) else obj[k])
+                for k in obj.keys() if k.startswith("realy_")}
+        extra = {}
+        if obj.type == "MESH":
+            extra = {"groups": sorted(g.name for g in obj.vertex_groups),
+                     "attributes": sorted(a.name for a in obj.data.attributes)}
+        out[obj.name] = (obj.type, keys, extra)
+    out["collections"] = sorted(c.name for c in bpy.data.collections)
+    out["cameras"] = sorted(c.name for c in bpy.data.cameras)
+    return out
