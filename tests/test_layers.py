@@ -43,7 +43,7 @@ LAYERS: dict[str, int | str] = {
     **{f"realy_build.{m}": STAGES for m in ("align", "wrap", "masks", "synth")},
     **{f"realy_build.synth.{m}": STAGES for m in ("options", "shape", "subdivide", "layout", "predictions")},
     "realy_build.rendering.views": STAGES,
-    **{f"realy_build.{m}": PIPELINES for m in ("cli", "demo", "render", "replacement")},
+    **{f"realy_build.{m}": PIPELINES for m in ("cli", "demo", "render", "replacement", "addon_build")},
     "realy_build.rendering.cli": PIPELINES,
     **{f"realy_eval.{m}": EVAL for m in ("", "basis", "basis_cli", "cli", "pipeline", "protocol", "report")},
     **{f"realy_eval.basis.{m}": EVAL for m in ("stack", "model", "measures", "figures", "files")},
@@ -235,3 +235,58 @@ def test_an_eval_folder_in_the_working_directory_does_not_shadow_realy_eval(tmp_
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert res.returncode == 0, res.stderr[-1000:]
     assert Path(res.stdout.strip()) == ROOT / "eval" / "basis" / "__init__.py"
+
+
+#: What the Blender add-on may import besides the standard library: Blender's own modules and numpy.
+ADDON_THIRD_PARTY = {"bpy", "mathutils", "bpy_extras", "gpu", "gpu_extras", "blf", "addon_utils", "numpy"}
+ADDON_DIR = ROOT / "blender_addon" / "realy_blender"
+
+
+def addon_violations(source: str, where: str) -> list[str]:
+    """Imports of an add-on module that Blender's own Python cannot satisfy: anything but the standard
+    library, Blender's modules and numpy, and any suite module outside layer 0 (it comes relatively,
+    through the packed ``realy_build``)."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names = [(node.lineno, a.name, 0) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [(node.lineno, node.module or "", node.level)]
+            if node.level and (node.module or "").startswith("realy_build"):
+                names += [(node.lineno, f"{node.module}.{a.name}", node.level) for a in node.names
+                          if f"{node.module}.{a.name}" in LAYERS]
+        else:
+            continue
+        for line, name, level in names:
+            if level:
+                if name.startswith("realy_build"):
+                    own = _own(name)
+                    if own is None or LAYERS[own] != FILES:
+                        out.append(f"{where} line {line}: {name} is not a numpy-only (layer 0) module")
+                continue
+            top = name.split(".")[0]
+            if top in ("realy_build", "realy_eval"):
+                out.append(f"{where} line {line}: absolute import of {name} (the add-on imports relatively)")
+            elif top not in sys.stdlib_module_names and top != "__future__" and top not in ADDON_THIRD_PARTY:
+                out.append(f"{where} line {line}: {name} is not available inside Blender")
+    return out
+
+
+def test_the_addon_imports_only_blender_numpy_and_layer_0():
+    found = []
+    files = [p for p in sorted(ADDON_DIR.glob("*.py"))]
+    assert len(files) >= 10
+    for path in files:
+        found += addon_violations(path.read_text(), path.name)
+    assert not found, "\n".join(found)
+
+
+@pytest.mark.parametrize("source, expect", [
+    ("import scipy.sparse", "not available inside Blender"),
+    ("from .realy_build.core.geometry import vertex_normals", "not a numpy-only"),
+    ("from .realy_build import template_masks", "not a numpy-only"),
+    ("from realy_build.core.mesh import Mesh", "absolute import"),
+])
+def test_a_forbidden_addon_import_is_named(source, expect):
+    found = addon_violations(source, "x.py")
+    assert found and expect in found[0], found
