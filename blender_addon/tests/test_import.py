@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 import pytest
-from conftest import anchor, scene_state
+from addon_helpers import anchor, scene_state
 from realy_blender import meshdata
 from realy_blender.realy_build.core.layout import KEYPOINT_DIR, REGION_DIR, REGIONS
 from realy_blender.realy_build.core.mesh import Mesh

@@ -8,7 +8,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from conftest import REALY_DATA, active, anchor, import_template, scene_state
+from addon_helpers import REALY_DATA, active, anchor, import_template, scene_state
 from realy_blender import meshdata
 from realy_blender.realy_build.core.keypoints import MIRROR, read_keypoint_definition
 from realy_blender.realy_build.core.obj import read_obj

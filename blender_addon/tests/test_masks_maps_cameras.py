@@ -8,7 +8,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from conftest import import_template, scene_state
+from addon_helpers import import_template, scene_state
 from realy_blender import meshdata
 from realy_blender.realy_build.core import camera as cam_mod
 from realy_blender.realy_build.core.colormap import error_colors_u8, error_rgb
