@@ -59,6 +59,11 @@ def read_error_map(path: Path, V: np.ndarray) -> np.ndarray:
 
 
 def apply_error_map(obj, err: np.ndarray, source: str) -> None:
+    with meshdata.object_mode(obj):
+        _apply_error_map(obj, err, source)
+
+
+def _apply_error_map(obj, err: np.ndarray, source: str) -> None:
     me = obj.data
     attr = me.attributes.get(ERROR_ATTRIBUTE)
     if attr is None or attr.domain != "POINT" or attr.data_type != "FLOAT":

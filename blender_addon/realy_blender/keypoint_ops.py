@@ -238,7 +238,29 @@ class REALY_OT_snap_keypoints(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (REALY_OT_load_keypoints, REALY_OT_save_keypoints, REALY_OT_mirror_keypoint, REALY_OT_snap_keypoints)
+class REALY_OT_new_keypoints(bpy.types.Operator):
+    """Start the active mesh's keypoints afresh: empty slots, 85 (iBUG-68 and REALY's 17) or 68"""
+
+    bl_idname = "realy.new_keypoints"
+    bl_label = "New Keypoints"
+    bl_options = {"REGISTER", "UNDO"}
+
+    slots: EnumProperty(name="Slots", items=(("85", "85 (REALY)", "iBUG-68 and REALY's 17 extra points"),
+                                             ("68", "68 (iBUG)", "iBUG-68 only, for 68-point templates")),
+                        default="85")
+
+    def execute(self, context):
+        try:
+            obj = meshdata.active_mesh(context, "start keypoints")
+        except InputError as exc:
+            return meshdata.report_error(self, exc)
+        meshdata.empty_keypoints(obj, int(self.slots))
+        obj.realy.active_slot = 0
+        return {"FINISHED"}
+
+
+CLASSES = (REALY_OT_new_keypoints, REALY_OT_load_keypoints, REALY_OT_save_keypoints, REALY_OT_mirror_keypoint,
+           REALY_OT_snap_keypoints)
 
 
 def register():

@@ -109,8 +109,9 @@ def show_vertex_colors() -> None:
 def load_masks(obj, directory: Path) -> list[str]:
     masks = load_template_masks(directory, n_vertices=len(obj.data.vertices))
     sets = {**masks.regions, **masks.cavities}
-    set_groups(obj, sets)
-    paint_overlay(obj, sets)
+    with meshdata.object_mode(obj):
+        set_groups(obj, sets)
+        paint_overlay(obj, sets)
     return mask_warnings(masks.regions, masks.cavities)
 
 

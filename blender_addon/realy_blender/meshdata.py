@@ -20,6 +20,7 @@ Conventions (the contract of every operator):
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from pathlib import Path
 
@@ -188,8 +189,26 @@ def report_error(op, exc: BaseException) -> set[str]:
 
 
 def active_mesh(context, doing: str):
+    """The active object when it is a mesh (its edit-mode changes flushed to the mesh), else an InputError."""
     obj = context.active_object
     if not is_mesh(obj):
         raise InputError(f"cannot {doing}: select a mesh object (the active object is "
                          f"{'none' if obj is None else repr(obj.name) + ', a ' + obj.type.lower()})")
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
     return obj
+
+
+@contextlib.contextmanager
+def object_mode(obj):
+    """Vertex groups and attributes can be written only outside edit mode: leave it for the block
+    (Blender's own mode switch, so edits are kept) and come back."""
+    mode = obj.mode
+    if mode != "EDIT":
+        yield
+        return
+    bpy.ops.object.mode_set(mode="OBJECT")
+    try:
+        yield
+    finally:
+        bpy.ops.object.mode_set(mode=mode)

@@ -150,3 +150,15 @@ def test_bad_meshes_and_no_active_object_are_one_report(tmp_path):
     with pytest.raises(RuntimeError, match="bad.obj"):
         bpy.ops.realy.import_mesh(filepath=str(bad))
     assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0
+
+
+def test_new_keypoints_and_edit_mode(tmp_path):
+    obj, kp_file = import_template("HIFI3D")
+    assert bpy.ops.realy.new_keypoints(slots="68") == {"FINISHED"}
+    tri, _, _ = meshdata.keypoints_of(obj)
+    assert len(tri) == 68 == len(obj.realy.slots) and (tri < 0).all()
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.realy.load_keypoints(filepath=str(kp_file)) == {"FINISHED"}
+    assert bpy.ops.realy.save_keypoints(filepath=str(tmp_path / "k.txt")) == {"FINISHED"}
+    assert obj.mode == "EDIT"
+    assert json.loads((tmp_path / "k.txt").read_text()) == json.loads(kp_file.read_text())

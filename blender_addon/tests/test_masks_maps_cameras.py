@@ -198,3 +198,14 @@ def test_views_json_with_missing_keys_changes_nothing(tmp_path, broken, problem)
         bpy.ops.realy.load_cameras(filepath=str(tmp_path / "views.json"))
     assert problem in str(err.value) and "views.json" in str(err.value)
     assert scene_state() == before
+
+
+def test_masks_load_and_save_in_edit_mode(tmp_path):
+    obj, _ = import_template("HIFI3D")
+    regions, _ = _masks_folder(meshdata.vertices_of(obj), tmp_path / "in")
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.realy.load_masks(directory=str(tmp_path / "in")) == {"FINISHED"}
+    assert obj.mode == "EDIT"
+    assert bpy.ops.realy.save_masks(directory=str(tmp_path / "out")) == {"FINISHED"}
+    back = load_template_masks(tmp_path / "out")
+    assert all(np.array_equal(back.regions[r], regions[r]) for r in regions)
