@@ -521,6 +521,125 @@ def run_masks(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------------------- template-masks
+
+TEMPLATE_MASKS_DESCRIPTION = """\
+Make a template's region masks (nose, mouth, forehead, cheek and the cavity areas) from its
+keypoints (realy_build/template_masks.py): the masks synth, wrap and masks generate when no
+--masks / --template-masks folder is given, written as a folder the add-on and those commands
+read (<name>.txt, one 0-based vertex index per line, and masks.json).
+
+--keypoints: 68 (iBUG) or 85 (REALY) keypoints of the template, as a REALY barycentric file
+([[face, b1, b2], ...]), one vertex index per line, 'x y z' rows (.txt, .npy, or an OBJ of 'v'
+rows; projected onto the surface) or a menpo .ljson.
+
+Written: OUT (a new or empty folder, or an earlier output of this command, replaced as a whole
+when done; marked by a hidden .realy-output file) and, with --plot, a PNG of the regions.
+"""
+
+TEMPLATE_MASKS_OWNER = "realy-build template-masks"
+
+
+def add_template_masks_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mesh", type=guard.path_type, required=True, metavar="TEMPLATE",
+                   help="the template mesh (OBJ or PLY)")
+    p.add_argument("--keypoints", type=guard.path_type, required=True, metavar="FILE",
+                   help="the template's 68 or 85 keypoints (barycentric, vertex indices, x y z rows or .ljson)")
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="DIR", help="the masks folder to write")
+    p.add_argument("--plot", type=guard.path_type, metavar="PNG", help="also draw the regions into this PNG")
+
+
+def run_template_masks(args: argparse.Namespace) -> int:
+    import logging
+
+    from .core.fileio import check_replaceable, staged_dir
+    from .core.keypoints import N_IBUG, N_REALY
+    from .core.maskfiles import mask_warnings
+    from .data import load_template, load_template_inputs
+    from .template_masks import plot_template_masks, save_template_masks
+
+    mesh_path = guard.check_input_file(_absolute(args.mesh), "template mesh (--mesh)")
+    kp_path = guard.check_input_file(args.keypoints, "template keypoints (--keypoints)")
+    out = output_dir(args.out, "--out", [mesh_path, kp_path])
+    check_replaceable(out, TEMPLATE_MASKS_OWNER)
+    plot = None
+    if args.plot is not None:
+        plot = _absolute(args.plot)
+        guard.check_output_file(args.plot, "--plot", inputs=[mesh_path, kp_path])
+        if plot.suffix.lower() != ".png":
+            raise UsageError("--plot must name a .png file", args.plot)
+    # the keypoint count first (reading the template is cheap, the masks are not); an absolute
+    # path is never taken for the names 'hifi3d' / 'menpo3d'
+    n = int(load_template(mesh_path, keypoints=kp_path).keypoints.shape[0])
+    if n not in (N_IBUG, N_REALY):
+        raise InputError(f"wrong keypoint count: {n} (expected {N_IBUG} or {N_REALY}, iBUG order first)", kp_path)
+    inputs = load_template_inputs(mesh_path, kp_path)
+    for line in mask_warnings(inputs.masks.regions, inputs.masks.cavities):
+        logging.getLogger("realy_build").warning("%s", line)
+    with staged_dir(out, owner=TEMPLATE_MASKS_OWNER) as stage:
+        save_template_masks(inputs.masks, stage)
+        if plot is not None:  # inside OUT it goes into the staged folder, else beside it
+            target = stage / plot.relative_to(out) if out in plot.parents else plot
+            plot_template_masks(inputs.mesh, inputs.masks, target, inputs.keypoints)
+    counts = ", ".join(f"{r} {len(v)}" for r, v in inputs.masks.regions.items())
+    cav = ", ".join(f"{c} {len(v)}" for c, v in inputs.masks.cavities.items())
+    print(f"template-masks: {counts} vertices (cavities: {cav}) of {inputs.mesh.n_vertices} -> {args.out}"
+          + (f"; figure {args.plot}" if plot is not None else ""))
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------------- addon
+
+ADDON_DESCRIPTION = """\
+Build the installable REALY Suite add-on for Blender (realy_build/addon_build.py): the add-on's
+sources (blender_addon/realy_blender/) plus copies of the suite's numpy-only modules it imports
+(read from its imports; the build stops with one line if one of them needs more than numpy and
+the standard library, which is all Blender's own Python has). Written in DIR:
+
+  realy_blender-<version>.zip          Blender 4.2 and later, as an extension (manifest at the
+                                       top): Edit > Preferences > Get Extensions > the menu at the
+                                       top right > Install from Disk..., or drag the zip into
+                                       Blender, or `blender --command extension install-file -r
+                                       user_default -e ZIP`. Built and validated with Blender's own
+                                       extension CLI from the bpy wheel (without the wheel: the
+                                       same layout, and a note that it was not validated).
+  realy_blender-<version>-legacy.zip   Blender 3.4 to 4.1, as a legacy add-on (one folder
+                                       realy_blender/ in the zip): Edit > Preferences > Add-ons >
+                                       Install..., pick the zip, then tick "REALY Suite".
+Blender 4.2+ takes either zip (the legacy zip's folder holds the manifest, so it is installed as
+the same extension); Blender 3.4-4.1 takes only the legacy zip.
+
+The add-on runs the suite's heavy stages (wrap, masks, ...) as subprocesses of a realy-suite
+environment: set its folder in the add-on's preferences (or REALY_SUITE_ENV). Both zips are
+deterministic for the same sources; DIR appears complete or not at all, and must be new, empty or
+an earlier output of this command.
+"""
+
+
+def add_addon_arguments(p: argparse.ArgumentParser) -> None:
+    from .addon_build import DEFAULT_SOURCE
+
+    p.add_argument("--out", type=guard.path_type, required=True, metavar="DIR", help="folder to write the zips in")
+    p.add_argument("--source", type=guard.path_type, default=DEFAULT_SOURCE, metavar="DIR",
+                   help="the add-on's sources, a folder named realy_blender (default: the checkout's "
+                        "blender_addon/realy_blender)")
+
+
+def run_addon(args: argparse.Namespace) -> int:
+    from .addon_build import build_addon
+
+    output_dir(args.out, "--out", [args.source])
+    res = build_addon(args.out, args.source)
+    checked = "validated by Blender's extension CLI" if res["validated"] else "NOT validated"
+    print(f"addon {res['version']}: {len(res['modules'])} realy_build modules packed with "
+          f"{len(res['addon_files'])} add-on files in {res['seconds']:.1f} s")
+    print(f"  Blender 4.2+ extension ({checked}): {res['extension_zip']}")
+    print(f"  Blender 3.4-4.1 legacy add-on:  {res['legacy_zip']}")
+    if res["note"]:
+        print(f"  note: {res['note']}")
+    return EXIT_OK
+
+
 # -------------------------------------------------------------------------------------- main
 
 AddArguments = Callable[[argparse.ArgumentParser], None]
@@ -534,6 +653,10 @@ SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
     "wrap": (add_wrap_arguments, run_wrap, "wrap the template onto an aligned scan (S_L)", WRAP_DESCRIPTION),
     "masks": (add_masks_arguments, run_masks, "carry region masks and keypoints from S_L to the scan",
               MASKS_DESCRIPTION),
+    "template-masks": (add_template_masks_arguments, run_template_masks,
+                       "make a template's region masks from its keypoints", TEMPLATE_MASKS_DESCRIPTION),
+    "addon": (add_addon_arguments, run_addon, "build the Blender add-on zips (4.2+ extension, 3.4-4.1 legacy add-on)",
+              ADDON_DESCRIPTION),
     "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth, evaluation, rendering, wrapping",
              DEMO_DESCRIPTION),
 }

@@ -39,6 +39,11 @@ class REALY_PG_scene(bpy.types.PropertyGroup):
     stage_status: StringProperty(default="")
     stage_progress: FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")
     last_error: StringProperty(default="")
+    stage_out: StringProperty(name="Output folder", subtype="DIR_PATH", default="",
+                              description="Where the stages write (realy.run_stage's out when it is not given)")
+    realy_data: StringProperty(name="REALY data", subtype="DIR_PATH", default="",
+                               description="REALY's public data/ folder (HIFI3D.obj, HIFI3D.txt), for the hifi3d "
+                                           "template; empty: the REALY_DATA environment variable")
 
 
 CLASSES = (REALY_PG_slot, REALY_PG_region_error, REALY_PG_object, REALY_PG_scene)
