@@ -21,6 +21,7 @@ bpy = pytest.importorskip("bpy")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # addon_helpers
 from addon_helpers import ADDON  # noqa: E402
 
+
 @pytest.fixture(scope="session", autouse=True)
 def addon():
     import addon_utils

@@ -209,3 +209,32 @@ def test_masks_load_and_save_in_edit_mode(tmp_path):
     assert bpy.ops.realy.save_masks(directory=str(tmp_path / "out")) == {"FINISHED"}
     back = load_template_masks(tmp_path / "out")
     assert all(np.array_equal(back.regions[r], regions[r]) for r in regions)
+
+
+@pytest.mark.slow
+def test_auto_masks_are_the_projects_automatic_masks(tmp_path, monkeypatch):
+    """realy.auto_masks runs realy-build template-masks in the suite's environment: the vertex
+    groups equal that command's own folder for the same keypoints."""
+    import subprocess
+
+    from addon_helpers import ROOT
+
+    env = ROOT / ".venv"
+    if not (env / "bin" / "realy-build").is_file():
+        pytest.fail(f"the suite's environment {env} has no bin/realy-build (run scripts/setup.sh)")
+    monkeypatch.setenv("REALY_SUITE_ENV", str(env))
+    obj, kp_file = import_template("HIFI3D")
+    with pytest.raises(RuntimeError, match="keypoint slots are empty"):
+        bpy.ops.realy.auto_masks()
+    bpy.ops.realy.load_keypoints(filepath=str(kp_file))
+    assert bpy.ops.realy.auto_masks() == {"FINISHED"}
+    got = {g.name for g in obj.vertex_groups}
+    subprocess.run([str(env / "bin" / "realy-build"), "template-masks", "--mesh", str(obj["realy_source"]),
+                    "--keypoints", str(kp_file), "--out", str(tmp_path / "cli")], check=True, capture_output=True)
+    want = load_template_masks(tmp_path / "cli")
+    from realy_blender.mask_ops import group_sets
+
+    sets = group_sets(obj)
+    assert got >= set(want.regions)
+    for name, idx in {**want.regions, **want.cavities}.items():
+        assert np.array_equal(sets.get(name, np.zeros(0, int)), idx), name
