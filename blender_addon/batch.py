@@ -223,6 +223,15 @@ class Batch:
         else:
             self.progress(subject, text)
 
+    def each(self, subjects, work) -> None:
+        """``work(stem, mesh)`` for every ``(stem, mesh, problem)``; one with a problem fails at once."""
+        for stem, mesh, problem in subjects:
+            self.k += 1
+            if problem is not None:
+                self.fail(stem, mesh, problem)
+                continue
+            self.run(stem, mesh, lambda stem=stem, mesh=mesh: work(stem, mesh))
+
     def summary(self) -> int:
         line = f"{PROG}: {len(self.done)} done, {len(self.failed)} failed"
         if self.failed:
@@ -380,12 +389,7 @@ def cmd_keypoints(api, args) -> int:
             batch.warn(stem, f"{moved} of {n} keypoints were not on a vertex: saved the corner of largest weight")
         return f"{n} keypoints from {kp_file.name} -> {out} ({args.format})"
 
-    for stem, mesh, problem in subjects:
-        batch.k += 1
-        if problem is not None:
-            batch.fail(stem, mesh, problem)
-            continue
-        batch.run(stem, mesh, lambda stem=stem, mesh=mesh: work(stem, mesh))
+    batch.each(subjects, work)
     _clear_scene(api)
     return batch.summary()
 
@@ -471,12 +475,7 @@ def cmd_masks_to_blend(api, args) -> int:
             batch.warn(stem, f"{masks}: {line}")
         return f"{done} -> {final}"
 
-    for stem, mesh, problem in subjects:
-        batch.k += 1
-        if problem is not None:
-            batch.fail(stem, mesh, problem)
-            continue
-        batch.run(stem, mesh, lambda stem=stem, mesh=mesh: work(stem, mesh))
+    batch.each(subjects, work)
     _clear_scene(api)
     return batch.summary()
 

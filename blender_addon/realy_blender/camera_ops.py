@@ -98,7 +98,7 @@ def add_camera(context, name: str, cam: Camera, rgb: Path | None, collection):
     return obj
 
 
-class REALY_OT_load_cameras(bpy.types.Operator):
+class REALY_OT_load_cameras(meshdata.FileBrowser, bpy.types.Operator):
     """Load a realy-render views.json as cameras (exact K, R, t) with each view's RGB as background"""
 
     bl_idname = "realy.load_cameras"
@@ -107,10 +107,6 @@ class REALY_OT_load_cameras(bpy.types.Operator):
 
     filepath: StringProperty(subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -152,12 +148,4 @@ class REALY_OT_view_camera(bpy.types.Operator):
 
 CLASSES = (REALY_OT_load_cameras, REALY_OT_view_camera)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -109,7 +109,7 @@ def set_summary(obj, subject: str, errors_mm: dict) -> None:
         item.name, item.error_mm = region, float(errors_mm[region])
 
 
-class REALY_OT_load_error_map(bpy.types.Operator):
+class REALY_OT_load_error_map(meshdata.FileBrowser, bpy.types.Operator):
     """Show an error map (error_maps/<subject>/<region>.ply) as a heat-map on the active region mesh, or a
     results.json subject's per-region errors (and its error map when the active object is one of its regions)"""
 
@@ -120,10 +120,6 @@ class REALY_OT_load_error_map(bpy.types.Operator):
     filepath: StringProperty(subtype="FILE_PATH")
     subject: StringProperty(description="the subject, for a results.json (empty: its only one)")
     filter_glob: StringProperty(default="*.ply;*.json", options={"HIDDEN"})
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -154,12 +150,4 @@ class REALY_OT_load_error_map(bpy.types.Operator):
 
 CLASSES = (REALY_OT_load_error_map,)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

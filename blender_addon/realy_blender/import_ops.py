@@ -35,7 +35,7 @@ def import_mesh_file(context, path: str | Path, name: str | None = None, collect
     return meshdata.new_mesh_object(context, name or path.stem, mesh.vertices, mesh.faces, path.resolve(), collection)
 
 
-class REALY_OT_import_mesh(bpy.types.Operator):
+class REALY_OT_import_mesh(meshdata.FileBrowser, bpy.types.Operator):
     """Import an OBJ or PLY keeping its vertex order and triangle ids (the suite's own reader)"""
 
     bl_idname = "realy.import_mesh"
@@ -44,10 +44,6 @@ class REALY_OT_import_mesh(bpy.types.Operator):
 
     filepath: StringProperty(subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.obj;*.ply", options={"HIDDEN"})
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -112,7 +108,7 @@ def add_subject(context, data: dict):
     return coll
 
 
-class REALY_OT_import_subject(bpy.types.Operator):
+class REALY_OT_import_subject(meshdata.FileBrowser, bpy.types.Operator):
     """Import a REALY subject (its four scan regions and keypoints) or, with no subject, a whole benchmark"""
 
     bl_idname = "realy.import_subject"
@@ -121,10 +117,6 @@ class REALY_OT_import_subject(bpy.types.Operator):
 
     directory: StringProperty(subtype="DIR_PATH", description="the benchmark folder (holding REALY_HIFI3D_keypoints/)")
     subject: StringProperty(description="the subject id; empty for every subject of the benchmark")
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -142,12 +134,4 @@ class REALY_OT_import_subject(bpy.types.Operator):
 
 CLASSES = (REALY_OT_import_mesh, REALY_OT_import_subject)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -117,7 +117,7 @@ def keypoints_text(obj, fmt: str) -> tuple[str, int]:
     raise InputError(f"unknown keypoint format {fmt!r} (BARYCENTRIC, INDICES or XYZ)")
 
 
-class REALY_OT_load_keypoints(bpy.types.Operator):
+class REALY_OT_load_keypoints(meshdata.FileBrowser, bpy.types.Operator):
     """Load a keypoint file onto the active mesh (REALY barycentric, vertex indices, x y z rows, .obj, .ljson)"""
 
     bl_idname = "realy.load_keypoints"
@@ -126,10 +126,6 @@ class REALY_OT_load_keypoints(bpy.types.Operator):
 
     filepath: StringProperty(subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.txt;*.json;*.obj;*.npy;*.ljson", options={"HIDDEN"})
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -141,7 +137,7 @@ class REALY_OT_load_keypoints(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class REALY_OT_save_keypoints(bpy.types.Operator):
+class REALY_OT_save_keypoints(meshdata.FileBrowser, bpy.types.Operator):
     """Save the active mesh's keypoints (every slot placed) as a REALY barycentric, vertex-index or x y z file"""
 
     bl_idname = "realy.save_keypoints"
@@ -150,10 +146,6 @@ class REALY_OT_save_keypoints(bpy.types.Operator):
 
     filepath: StringProperty(subtype="FILE_PATH")
     format: EnumProperty(name="Format", items=FORMATS, default="BARYCENTRIC")
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -262,12 +254,4 @@ class REALY_OT_new_keypoints(bpy.types.Operator):
 CLASSES = (REALY_OT_new_keypoints, REALY_OT_load_keypoints, REALY_OT_save_keypoints, REALY_OT_mirror_keypoint,
            REALY_OT_snap_keypoints)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -115,7 +115,7 @@ def load_masks(obj, directory: Path) -> list[str]:
     return mask_warnings(masks.regions, masks.cavities)
 
 
-class REALY_OT_load_masks(bpy.types.Operator):
+class REALY_OT_load_masks(meshdata.FileBrowser, bpy.types.Operator):
     """Load a masks folder (masks.json and one index file per region) as vertex groups"""
 
     bl_idname = "realy.load_masks"
@@ -123,10 +123,6 @@ class REALY_OT_load_masks(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     directory: StringProperty(subtype="DIR_PATH")
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -154,7 +150,7 @@ def save_masks(obj, directory: Path) -> list[str]:
     return mask_warnings(regions, cavities)
 
 
-class REALY_OT_save_masks(bpy.types.Operator):
+class REALY_OT_save_masks(meshdata.FileBrowser, bpy.types.Operator):
     """Save the region vertex groups as a masks folder (masks.json and one index file per region)"""
 
     bl_idname = "realy.save_masks"
@@ -162,10 +158,6 @@ class REALY_OT_save_masks(bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     directory: StringProperty(subtype="DIR_PATH")
-
-    def invoke(self, context, event):
-        context.window_manager.fileselect_add(self)
-        return {"RUNNING_MODAL"}
 
     def execute(self, context):
         try:
@@ -216,12 +208,4 @@ class REALY_OT_auto_masks(bpy.types.Operator):
 
 CLASSES = (REALY_OT_load_masks, REALY_OT_save_masks, REALY_OT_auto_masks)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

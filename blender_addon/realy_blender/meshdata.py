@@ -181,6 +181,14 @@ def barycentric(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return out / out.sum(axis=1, keepdims=True)
 
 
+class FileBrowser:
+    """Operators with a ``filepath`` or ``directory``: run from the UI, they open the file browser first."""
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+
 def report_error(op, exc: BaseException) -> set[str]:
     """One line in Blender's report area (and a RuntimeError for ``bpy.ops`` callers)."""
     line = exc.line() if isinstance(exc, InputError) else printable(" ".join(str(exc).split()))
