@@ -71,14 +71,13 @@ def main(argv: list[str]) -> dict:
     import addon_utils
 
     addon_utils.enable("realy_blender", default_set=True, handle_error=None)
+    from _machine import machine_info
     from realy_blender import meshdata
     from realy_blender.errormap_ops import paint_heat_map
     from realy_blender.realy_build.core.maskfiles import TemplateMasks, save_template_masks
     from realy_blender.realy_build.core.mesh import Mesh
     from realy_blender.realy_build.core.obj import write_obj
     from realy_blender.realy_build.core.ply import write_ply
-
-    from _machine import machine_info
 
     out: dict = {"machine": machine_info(), "blender": bpy.app.version_string, "repeat": args.repeat}
     with tempfile.TemporaryDirectory() as tmp:
