@@ -33,3 +33,16 @@ if ! command -v blender >/dev/null 2>&1 && [ "${REALY_NO_SYSTEM_BLENDER:-0}" != 
     echo "setup: note: no blender binary on PATH; the Blender-binary tests will be skipped" >&2
   fi
 fi
+# An X server for the add-on's GUI test (tests/test_addon_gui.py runs Blender under xvfb-run): Debian's
+# xvfb and xauth when xvfb-run is missing and apt-get can be used; without them that test skips.
+if ! command -v xvfb-run >/dev/null 2>&1 && [ "${REALY_NO_SYSTEM_BLENDER:-0}" != 1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing Debian's xvfb and xauth (for the add-on's GUI test)" >&2
+    if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+          xvfb xauth >/dev/null; }; then
+      echo "setup: warning: could not install xvfb; the add-on's GUI test will be skipped" >&2
+    fi
+  else
+    echo "setup: note: no xvfb-run on PATH; the add-on's GUI test will be skipped" >&2
+  fi
+fi
