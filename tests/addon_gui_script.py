@@ -116,12 +116,9 @@ def simulate(kind, value, xy, **mods):
 
 
 def operator_exists(idname: str) -> bool:
-    mod, _, name = idname.partition(".")
-    try:
-        getattr(getattr(bpy.ops, mod), name).get_rna_type()
-    except (AttributeError, KeyError):
-        return False
-    return True
+    from realy_blender.ui import operator_exists as registered
+
+    return registered(idname)
 
 
 def rect(region) -> list[int]:
