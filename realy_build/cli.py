@@ -1,5 +1,7 @@
-"""realy-build: build REALY-style benchmarks, one subcommand per stage (synth, align, wrap, masks)
-and the main job (demo, in :mod:`realy_build.demo`).
+"""realy-build: build REALY-style benchmarks stage by stage, the Blender add-on, and the demo.
+
+Subcommands: synth, align, wrap, masks and template-masks (the stages), addon (the Blender add-on's
+zips, :mod:`realy_build.addon_build`) and the main job (demo, in :mod:`realy_build.demo`).
 
 Each subcommand is a pair of plain functions in :data:`SUBCOMMANDS`: ``add_arguments(parser)`` and
 ``run(args) -> exit code``. Adding a subcommand is one more entry. Rendering has its own entry point,
