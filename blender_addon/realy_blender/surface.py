@@ -8,32 +8,25 @@ rebuilt when the mesh's vertices or triangles change.
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from . import meshdata
 
-_CACHE: dict[str, tuple[str, BVHTree, np.ndarray, np.ndarray]] = {}
-
-
-def _key(V: np.ndarray, T: np.ndarray) -> str:
-    h = hashlib.sha1(np.ascontiguousarray(V, dtype=np.float32).tobytes())
-    h.update(np.ascontiguousarray(T, dtype=np.int64).tobytes())
-    return h.hexdigest()
+_CACHE: dict[str, tuple[BVHTree, np.ndarray, np.ndarray]] = {}
 
 
 def tree(obj) -> tuple[BVHTree, np.ndarray, np.ndarray]:
-    """``(bvh, vertices (n, 3) float64, triangles (m, 3) int64)`` of the object's mesh."""
+    """``(bvh, vertices (n, 3) float64, triangles (m, 3) int64)`` of the object's mesh (the cached
+    tree while the vertices and triangles are those it was built from)."""
     V, T = meshdata.vertices_of(obj), meshdata.triangles_of(obj)
-    key = _key(V, T)
     hit = _CACHE.get(obj.name_full)
-    if hit is not None and hit[0] == key:
-        return hit[1], hit[2], hit[3]
+    if hit is not None and hit[1].shape == V.shape and hit[2].shape == T.shape \
+            and np.array_equal(hit[1], V) and np.array_equal(hit[2], T):
+        return hit
     bvh = BVHTree.FromPolygons(V.tolist(), T.tolist(), all_triangles=True)
-    _CACHE[obj.name_full] = (key, bvh, V, T)
+    _CACHE[obj.name_full] = (bvh, V, T)
     return bvh, V, T
 
 
