@@ -22,17 +22,39 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # addon_helpers
 from addon_helpers import ADDON  # noqa: E402
 
 
+def _registered() -> bool:
+    try:
+        bpy.ops.realy.import_mesh.get_rna_type()
+    except (AttributeError, KeyError):
+        return False
+    return True
+
+
+def _enable():
+    import addon_utils
+
+    mod = addon_utils.enable(ADDON, default_set=True, handle_error=None)
+    assert mod is not None and _registered(), "the add-on did not enable"
+    return mod
+
+
 @pytest.fixture(scope="session", autouse=True)
 def addon():
     import addon_utils
 
-    mod = addon_utils.enable(ADDON, default_set=True, handle_error=None)
-    assert mod is not None, "the add-on did not enable"
+    mod = _enable()
     yield mod
     addon_utils.disable(ADDON, default_set=True)
 
 
 @pytest.fixture(autouse=True)
 def empty_scene(addon):
+    """An empty scene, and the add-on registered: another test file in the same process (the
+    renderer's) may have reset Blender with ``read_factory_settings``, which unregisters add-ons."""
+    if not _registered():
+        import addon_utils
+
+        addon_utils.disable(ADDON, default_set=True)
+        _enable()
     bpy.ops.wm.read_homefile(use_empty=True)
     yield
