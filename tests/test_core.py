@@ -308,3 +308,18 @@ def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
     assert (np.linalg.norm(one.vertices[lmk] - targets, axis=1).mean()
             < 0.5 * np.linalg.norm(v[lmk] - targets, axis=1).mean())
     assert (fast.n_factorizations == 1) != with_island  # the shortcut needs no 4n x 4n factor
+
+
+def test_the_numpy_colour_map_is_matplotlibs_jet():
+    """The error maps' colours (realy-eval's PLY files and the add-on's heat-map) come from
+    core.colormap, which must sample jet exactly as matplotlib does (256-entry table)."""
+    from matplotlib import colormaps
+
+    from realy_build.core.colormap import error_colors_u8, jet
+
+    t = np.concatenate([np.linspace(-0.2, 1.2, 20001), np.arange(257) / 256, [np.nan]])
+    want = colormaps["jet"](np.nan_to_num(t, nan=0.0))[:, :3]
+    assert np.abs(jet(t) - want).max() < 1e-12
+    err = np.linspace(0, 6, 1001)
+    assert np.array_equal(error_colors_u8(err, 4.0), (colormaps["jet"](np.clip(err / 4.0, 0, 1))[:, :3] * 255)
+                          .round().astype(np.uint8))

@@ -21,11 +21,16 @@ N = 256
 
 
 def _table() -> np.ndarray:
-    x = np.linspace(0.0, 1.0, N)
+    """The 256-entry table, with matplotlib's own arithmetic (``colors._create_lookup_table``), so
+    that even the values that round at x.5 when scaled to 0-255 come out the same."""
+    xind = (N - 1) * np.linspace(0.0, 1.0, N)
     out = np.empty((N, 3))
     for c, name in enumerate(("red", "green", "blue")):
         seg = np.asarray(_JET[name], dtype=np.float64)
-        out[:, c] = np.interp(x, seg[:, 0], seg[:, 1])
+        x, y0, y1 = seg[:, 0] * (N - 1), seg[:, 1], seg[:, 2]
+        ind = np.searchsorted(x, xind)[1:-1]
+        distance = (xind[1:-1] - x[ind - 1]) / (x[ind] - x[ind - 1])
+        out[:, c] = np.concatenate([[y1[0]], distance * (y0[ind] - y1[ind - 1]) + y1[ind - 1], [y0[-1]]])
     return np.clip(out, 0.0, 1.0)
 
 
