@@ -23,11 +23,23 @@ from addon_helpers import ADDON  # noqa: E402
 
 
 def _registered() -> bool:
+    if ADDON not in bpy.context.preferences.addons:  # its preferences are gone with a reset too
+        return False
     try:
         bpy.ops.realy.import_mesh.get_rna_type()
     except (AttributeError, KeyError):
         return False
     return True
+
+
+def _ensure_enabled() -> None:
+    """Re-enable the add-on when another test file in the same process (the renderer's) reset Blender
+    with ``read_factory_settings``, which unregisters add-ons and forgets their preferences."""
+    if not _registered():
+        import addon_utils
+
+        addon_utils.disable(ADDON, default_set=True)
+        _enable()
 
 
 def _enable():
@@ -47,14 +59,16 @@ def addon():
     addon_utils.disable(ADDON, default_set=True)
 
 
-@pytest.fixture(autouse=True)
-def empty_scene(addon):
-    """An empty scene, and the add-on registered: another test file in the same process (the
-    renderer's) may have reset Blender with ``read_factory_settings``, which unregisters add-ons."""
-    if not _registered():
-        import addon_utils
+@pytest.fixture(scope="module", autouse=True)
+def registered(addon):
+    """Before a module's own module-scoped fixtures: the add-on is registered."""
+    _ensure_enabled()
+    yield
 
-        addon_utils.disable(ADDON, default_set=True)
-        _enable()
+
+@pytest.fixture(autouse=True)
+def empty_scene(registered):
+    """An empty scene, with the add-on registered."""
+    _ensure_enabled()
     bpy.ops.wm.read_homefile(use_empty=True)
     yield
