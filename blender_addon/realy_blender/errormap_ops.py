@@ -16,7 +16,6 @@ import numpy as np
 from bpy.props import StringProperty
 
 from . import meshdata
-from .mask_ops import set_point_colors
 from .realy_build.core.colormap import error_rgb
 from .realy_build.core.errors import InputError
 from .realy_build.core.guard import check_input_file
@@ -35,7 +34,7 @@ def paint_heat_map(obj, max_mm: float) -> np.ndarray:
     err = np.empty(len(me.vertices), dtype=np.float32)
     me.attributes[ERROR_ATTRIBUTE].data.foreach_get("value", err)
     rgb = error_rgb(err, max_mm)
-    set_point_colors(obj, HEAT_MAP, rgb)
+    meshdata.set_point_colors(obj, HEAT_MAP, rgb)
     return rgb
 
 
@@ -64,12 +63,7 @@ def apply_error_map(obj, err: np.ndarray, source: str) -> None:
 
 
 def _apply_error_map(obj, err: np.ndarray, source: str) -> None:
-    me = obj.data
-    attr = me.attributes.get(ERROR_ATTRIBUTE)
-    if attr is None or attr.domain != "POINT" or attr.data_type != "FLOAT":
-        if attr is not None:
-            me.attributes.remove(attr)
-        attr = me.attributes.new(ERROR_ATTRIBUTE, "FLOAT", "POINT")
+    attr = meshdata.point_attribute(obj.data.attributes, ERROR_ATTRIBUTE, "FLOAT")
     attr.data.foreach_set("value", np.asarray(err, dtype=np.float32))
     obj["realy_error_map"] = source
     paint_heat_map(obj, obj.realy.max_mm)

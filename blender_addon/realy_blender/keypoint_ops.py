@@ -34,6 +34,7 @@ from .realy_build.core.keypoints import (
     format_points,
     format_vertex_indices,
     parse_barycentric,
+    read_keypoint_definition,
     read_ljson,
     read_points,
 )
@@ -69,8 +70,6 @@ def read_keypoint_file(path: Path, V: np.ndarray, T: np.ndarray) -> tuple[np.nda
             kp = parse_barycentric(text, path, n_faces=len(T))
             tri, w = kp.triangles, kp.weights
         elif len(_first_row(text)) == 1:
-            from .realy_build.core.keypoints import read_keypoint_definition
-
             kp = read_keypoint_definition(path, T, n_vertices=len(V))
             tri, w = kp.triangles, kp.weights
         else:

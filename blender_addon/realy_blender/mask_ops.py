@@ -75,35 +75,7 @@ def paint_overlay(obj, sets: dict[str, np.ndarray]) -> None:
     rgb[count == 0] = _OUTSIDE_COLOR
     for cavity in CAVITIES:
         rgb[sets.get(cavity, np.zeros(0, dtype=np.int64))] = _CAVITY_COLOR
-    set_point_colors(obj, OVERLAY, rgb)
-
-
-def set_point_colors(obj, name: str, rgb: np.ndarray) -> None:
-    """A per-vertex FLOAT_COLOR attribute ``name`` (RGBA, alpha 1), made the active colour, and the
-    3D views switched to show it."""
-    me = obj.data
-    attr = me.color_attributes.get(name)
-    if attr is None or attr.domain != "POINT" or attr.data_type != "FLOAT_COLOR":
-        if attr is not None:
-            me.color_attributes.remove(attr)
-        attr = me.color_attributes.new(name, "FLOAT_COLOR", "POINT")
-    rgba = np.ones((len(me.vertices), 4), dtype=np.float32)
-    rgba[:, :3] = rgb
-    attr.data.foreach_set("color", rgba.ravel())
-    me.color_attributes.active_color = attr
-    me.update()
-    show_vertex_colors()
-
-
-def show_vertex_colors() -> None:
-    screen = getattr(bpy.context, "screen", None)
-    for area in (screen.areas if screen else ()):
-        if area.type == "VIEW_3D":
-            shading = area.spaces.active.shading
-            if shading.type not in ("SOLID", "MATERIAL", "RENDERED"):
-                shading.type = "SOLID"
-            if shading.type == "SOLID":
-                shading.color_type = "VERTEX"
+    meshdata.set_point_colors(obj, OVERLAY, rgb)
 
 
 def load_masks(obj, directory: Path) -> list[str]:

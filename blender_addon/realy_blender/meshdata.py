@@ -192,6 +192,44 @@ def barycentric(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return out / out.sum(axis=1, keepdims=True)
 
 
+# ------------------------------------------------------------------------------ per-vertex data
+def point_attribute(attributes, name: str, data_type: str):
+    """The per-vertex attribute ``name`` of type ``data_type`` in ``attributes`` (``mesh.attributes``
+    or ``mesh.color_attributes``), made anew when it is missing or of another domain or type."""
+    attr = attributes.get(name)
+    if attr is None or attr.domain != "POINT" or attr.data_type != data_type:
+        if attr is not None:
+            attributes.remove(attr)
+        attr = attributes.new(name, data_type, "POINT")
+    return attr
+
+
+def set_point_colors(obj, name: str, rgb: np.ndarray) -> None:
+    """A per-vertex FLOAT_COLOR attribute ``name`` (RGBA, alpha 1), made the active colour, and the
+    3D views switched to show it."""
+    me = obj.data
+    attr = point_attribute(me.color_attributes, name, "FLOAT_COLOR")
+    rgba = np.ones((len(me.vertices), 4), dtype=np.float32)
+    rgba[:, :3] = rgb
+    attr.data.foreach_set("color", rgba.ravel())
+    me.color_attributes.active_color = attr
+    me.update()
+    show_vertex_colors()
+
+
+def show_vertex_colors() -> None:
+    """The current screen's 3D views show the active colour attribute."""
+    screen = getattr(bpy.context, "screen", None)
+    for area in (screen.areas if screen else ()):
+        if area.type == "VIEW_3D":
+            shading = area.spaces.active.shading
+            if shading.type not in ("SOLID", "MATERIAL", "RENDERED"):
+                shading.type = "SOLID"
+            if shading.type == "SOLID":
+                shading.color_type = "VERTEX"
+
+
+# -------------------------------------------------------------------------------- operators
 class FileBrowser:
     """Operators with a ``filepath`` or ``directory``: run from the UI, they open the file browser first."""
 
@@ -207,12 +245,17 @@ def report_error(op, exc: BaseException) -> set[str]:
     return {"CANCELLED"}
 
 
-def active_mesh(context, doing: str):
-    """The active object when it is a mesh (its edit-mode changes flushed to the mesh), else an InputError."""
-    obj = context.active_object
+def require_mesh(obj, doing: str):
+    """``obj`` when it is a mesh object, else an InputError saying what ``doing`` needs."""
     if not is_mesh(obj):
         raise InputError(f"cannot {doing}: select a mesh object (the active object is "
                          f"{'none' if obj is None else repr(obj.name) + ', a ' + obj.type.lower()})")
+    return obj
+
+
+def active_mesh(context, doing: str):
+    """The active object when it is a mesh (its edit-mode changes flushed to the mesh), else an InputError."""
+    obj = require_mesh(context.active_object, doing)
     if obj.mode == "EDIT":
         obj.update_from_editmode()
     return obj

@@ -144,9 +144,7 @@ def _window_region(area):
 
 def _pickable(obj, doing: str = "pick keypoints"):
     """The object if keypoints can be picked on it, else a one-line :class:`InputError`."""
-    if not meshdata.is_mesh(obj):
-        raise InputError(f"cannot {doing}: select a mesh object (the active object is "
-                         f"{'none' if obj is None else repr(obj.name) + ', a ' + obj.type.lower()})")
+    meshdata.require_mesh(obj, doing)
     if obj.mode != "OBJECT":
         raise InputError(f"cannot {doing}: {obj.name!r} is in {obj.mode.lower()} mode; switch to object mode (Tab)")
     if not len(obj.data.polygons):

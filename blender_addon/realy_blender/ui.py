@@ -21,14 +21,12 @@ import numpy as np
 from bpy.props import FloatVectorProperty, PointerProperty
 
 from . import meshdata
+from .mask_ops import GROUPS as MASK_GROUPS
+from .mask_ops import group_sets
 from .realy_build.core.colormap import error_rgb
 from .realy_build.core.errors import InputError
-from .realy_build.core.layout import CAVITIES, REGIONS
 
 CATEGORY = "REALY"
-MASK_GROUPS = (*REGIONS, *CAVITIES)
-#: A group's vertex is counted when its weight is at least this (as the masks operators read them).
-INSIDE_WEIGHT = 0.5
 #: Colour swatches of the heat-map legend (0 mm ... max mm).
 LEGEND_STEPS = 6
 #: Vertex counts of the mask groups are recounted at most this often while nothing tells of a change.
@@ -85,22 +83,17 @@ _counts: dict[str, tuple] = {}  # object name -> (signature, time, {group: count
 
 
 def group_counts(obj) -> dict[str, int]:
-    """Vertices (weight >= 0.5) of each mask group the object has. Counting is a Python loop over
-    the vertices (0.07-0.1 s for 100k: vertex groups have no array access), so it is cached until
-    the object's geometry changes (depsgraph), its groups change, or ``COUNT_REFRESH_SECONDS``."""
+    """Vertices of each mask group the object has, as the masks operators read them
+    (:func:`.mask_ops.group_sets`). That is a Python loop over the vertices (0.07-0.1 s for 100k:
+    vertex groups have no array access), so it is cached until the object's geometry changes
+    (depsgraph), its groups change, or ``COUNT_REFRESH_SECONDS``."""
     wanted = {vg.index: vg.name for vg in obj.vertex_groups if vg.name in MASK_GROUPS}
     sig = (len(obj.data.vertices), tuple(sorted(wanted.items())))
     hit = _counts.get(obj.name_full)
     now = time.monotonic()
     if hit is not None and hit[0] == sig and now - hit[1] < COUNT_REFRESH_SECONDS:
         return hit[2]
-    counts = dict.fromkeys(wanted.values(), 0)
-    if wanted:
-        for v in obj.data.vertices:
-            for g in v.groups:
-                name = wanted.get(g.group)
-                if name is not None and g.weight >= INSIDE_WEIGHT:
-                    counts[name] += 1
+    counts = {name: len(idx) for name, idx in group_sets(obj).items()}
     _counts[obj.name_full] = (sig, now, counts)
     return counts
 
