@@ -305,30 +305,45 @@ def calibrate(template, detector: Detector, settings: AlignSettings, cache_dir=N
                         f"calibration {cache}")
         except (ValueError, KeyError):
             pass
+    log(f"calibrating {detector.name} on template {template.name} (once; cached in {cache.parent})")
+    mean, views = detect_around(template.mesh, template.keypoints, detector, settings, f"template {template.name}")
+    if mean is None:
+        raise AlignmentError(f"{detector.name} finds no face on the template's own render: calibration impossible "
+                             "(give a mapping with --calibration)", template.mesh.path, f"template {template.name}")
+    kdef = keypoints_on_surface(template.mesh, mean)
+    write_text_atomic(cache, json.dumps({"detector": detector.name, "detector_version": detector.version(),
+                                         "template": template.name, "template_hash": key, "views": views,
+                                         "faces": kdef.triangles.tolist(),
+                                         "bary": np.round(kdef.weights, 8).tolist()}))
+    return kdef, f"calibration {cache} ({views} views)"
+
+
+#: The calibration's views: the template camera and four views 8 degrees around it (yaw, pitch).
+CALIBRATION_VIEWS = ((0, 0), (8, 0), (-8, 0), (0, 8), (0, -8))
+
+
+def detect_around(mesh: Mesh, keypoints: np.ndarray, detector: Detector, settings: AlignSettings,
+                  subject: str) -> tuple[np.ndarray | None, int]:
+    """The detector's points on ``mesh`` (already in the template's frame; ``keypoints`` frame the
+    camera): shaded renders at ``settings.calibration_resolution`` from :data:`CALIBRATION_VIEWS`,
+    each detection lifted onto the mesh, the liftings averaged. (None, 0) when no view has a face.
+
+    The calibration does this on the template; doing it on another mesh in the same frame gives
+    points that correspond to the calibration's by construction (same views, light and size)."""
     from .rendering.scene import PreviewScene
 
-    log(f"calibrating {detector.name} on template {template.name} (once; cached in {cache.parent})")
     size = settings.calibration_resolution
-    tc = template_camera(template.keypoints, settings, size)
-    query = SurfaceQuery(template.mesh.vertices, template.mesh.faces)
+    tc = template_camera(keypoints, settings, size)
+    query = SurfaceQuery(mesh.vertices, mesh.faces)
     lifts = []
-    cfg = _render_cfg(settings, size)
-    with PreviewScene(template.mesh, None, cfg, shaded=True, subject=f"template {template.name}") as scene:
-        for yaw, pitch in ((0, 0), (8, 0), (-8, 0), (0, 8), (0, -8)):
+    with PreviewScene(mesh, None, _render_cfg(settings, size), shaded=True, subject=subject) as scene:
+        for yaw, pitch in CALIBRATION_VIEWS:
             cam = _orbit(tc, yaw, pitch)
             det = detector.detect(scene.render(cam))
             if det is None or det.n != detector.n_points:
                 continue
             lifts.append(lift(cam, det.points, query).points)
-    if not lifts:
-        raise AlignmentError(f"{detector.name} finds no face on the template's own render: calibration impossible "
-                             "(give a mapping with --calibration)", template.mesh.path, f"template {template.name}")
-    kdef = keypoints_on_surface(template.mesh, np.mean(lifts, axis=0))
-    write_text_atomic(cache, json.dumps({"detector": detector.name, "detector_version": detector.version(),
-                                         "template": template.name, "template_hash": key, "views": len(lifts),
-                                         "faces": kdef.triangles.tolist(),
-                                         "bary": np.round(kdef.weights, 8).tolist()}))
-    return kdef, f"calibration {cache} ({len(lifts)} views)"
+    return (np.mean(lifts, axis=0), len(lifts)) if lifts else (None, 0)
 
 
 def _orbit(tc: TemplateCamera, yaw_deg: float, pitch_deg: float) -> Camera:
@@ -672,8 +687,10 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
     with staged_outputs(out_dir, "align") as stage:
         T = result.transform
         aligned = scan.copy(T.apply(scan.vertices))
-        aligned.mtllib = (copy_material(scan_path, scan, stage, "aligned.mtl") if scan_path.suffix.lower() == ".obj"
-                          else None)
+        # a shaded alignment never reads the material: one that is missing is left out, not an error
+        keep_mtl = scan_path.suffix.lower() == ".obj" and bool(scan.mtllib) and not (
+            settings.shaded and not (scan_path.parent / scan.mtllib).is_file())
+        aligned.mtllib = copy_material(scan_path, scan, stage, "aligned.mtl") if keep_mtl else None
         write_obj(stage / "aligned.obj", aligned)
         used = result.targets.use & result.inliers
         png.write_png(stage / "frontal.png", draw(result.image, result.detection, used))
