@@ -34,6 +34,10 @@ DETECTORS = ("mediapipe", "dlib")
 MEDIAPIPE_FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
                        152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 IBUG_JAW = tuple(range(17))
+# The eyebrows (mp.solutions.face_mesh.FACEMESH_RIGHT_EYEBROW + FACEMESH_LEFT_EYEBROW; iBUG 17-26): on a
+# shaded render there are no eyebrows to see, and the detectors place them from the face's overall shape.
+MEDIAPIPE_BROWS = (46, 52, 53, 55, 63, 65, 66, 70, 105, 107, 276, 282, 283, 285, 293, 295, 296, 300, 334, 336)
+IBUG_BROWS = tuple(range(17, 27))
 
 
 @contextlib.contextmanager
@@ -78,6 +82,7 @@ class Detector:
     name = ""
     n_points = 0
     contour: tuple[int, ...] = ()  # silhouette points: view-dependent on the surface
+    brows: tuple[int, ...] = ()  # eyebrow points: guessed from the shape on an untextured render
     candidate_min_score = 0.0  # the automatic start ignores candidate views scoring below this
     face_min_score = 0.0  # a frontal render of the aligned scan must score at least this
 
@@ -104,6 +109,7 @@ class MediaPipeDetector(Detector):
     name = "mediapipe"
     n_points = 478
     contour = MEDIAPIPE_FACE_OVAL
+    brows = MEDIAPIPE_BROWS
     # the face detector's confidence. Faceless shapes score up to 0.66 in candidate views (a shaded egg
     # or torus); james' best candidate view scores 0.77-0.96 (shaded to textured), his frontal renders
     # 0.87-0.91 shaded and 0.95 textured.
@@ -177,6 +183,7 @@ class DlibDetector(Detector):
     name = "dlib"
     n_points = 68
     contour = IBUG_JAW
+    brows = IBUG_BROWS
 
     def __init__(self, upsample: int = 1):
         try:
