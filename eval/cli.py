@@ -76,6 +76,8 @@ protocols
   paper   follows the paper where the code differs (see README, "Protocols")
 
 realy-eval basis --meshes DIR --out NAME.npz exports a PCA 3DMM basis (realy-eval basis --help).
+realy-eval keypoints --template MY.obj --template_dir REALY/data --out MY.txt makes the 85
+keypoints for a topology of your own (realy-eval keypoints --help).
 
 Every argument is checked before any work: a missing folder, an unusable metrical scale file
 or topology, or a --save that is a file, cannot be written or holds an input ends the run at

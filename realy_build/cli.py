@@ -692,7 +692,12 @@ def realy_eval(argv: list[str] | None = None) -> int:
     the basis figure (the evaluation package itself never imports a stage)."""
     from realy_eval.cli import main as eval_main
 
-    return eval_main(argv, renderer=_renderer())
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "keypoints":  # realy-eval keypoints ...: uses the align and wrap stages
+        from .template_keypoints import main as keypoints_main
+
+        return keypoints_main(args[1:])
+    return eval_main(args, renderer=_renderer())
 
 
 def main(argv: list[str] | None = None) -> int:
