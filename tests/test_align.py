@@ -455,3 +455,33 @@ def test_no_face_from_any_orientation_fails_clearly(tmp_path, template, mp_sessi
         print(f"no face ({name}):", lines[name])
     assert "no face found by mediapipe from any of 72 candidate orientations" in lines["box"] and "box" in lines["box"]
     assert "frontal render" in lines["egg"] and "egg" in lines["egg"]
+
+
+@pytest.mark.slow
+def test_shaded_alignment_of_an_obj_whose_material_is_missing(tmp_path):
+    """REALY's FLAME.obj names a template.mtl it does not ship: --shaded never reads the material,
+    so the alignment goes on and aligned.obj has no material line (it used to fail on copying it)."""
+    import os
+
+    from realy_build.cli import main as build_main
+    from realy_build.core.keypoints import format_points, read_keypoint_definition
+
+    data = Path(__file__).resolve().parents[2] / "shared" / "anchors" / "realy_data"
+    if not (data / "FLAME.obj").is_file():
+        if os.environ.get("REALY_REQUIRE_DATA") == "1":
+            pytest.fail(f"anchor data missing: {data}")
+        pytest.skip("REALY anchor data not present")
+    if not (_have("bpy") and _have("mediapipe")):
+        pytest.skip("needs bpy and mediapipe")
+    mesh = read_obj(data / "FLAME.obj")
+    assert mesh.mtllib == "template.mtl" and not (data / "template.mtl").exists()
+    kp = read_keypoint_definition(data / "FLAME.txt", mesh.faces).evaluate(mesh.vertices, mesh.faces)
+    (tmp_path / "init.txt").write_text(format_points(kp))
+    out = tmp_path / "out"
+    assert build_main(["align", "--scan", str(data / "FLAME.obj"), "--shaded", "--template", "hifi3d",
+                       "--realy-data", str(data), "--init-landmarks", str(tmp_path / "init.txt"), "--out", str(out),
+                       "--quiet"]) == 0
+    text = (out / "aligned.obj").read_text()
+    assert "mtllib" not in text and not (out / "aligned.mtl").exists()
+    doc = json.loads((out / "alignment.json").read_text())
+    assert doc["converged"] and 0.5 < doc["scale"] < 2.0
