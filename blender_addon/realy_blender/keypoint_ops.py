@@ -250,7 +250,55 @@ class REALY_OT_new_keypoints(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (REALY_OT_new_keypoints, REALY_OT_load_keypoints, REALY_OT_save_keypoints, REALY_OT_mirror_keypoint,
+class REALY_OT_auto_keypoints(bpy.types.Operator):
+    """Place REALY's 85 keypoints automatically: realy-eval keypoints (align, wrap HIFI3D, carry its keypoints), run
+    in the realy-suite environment on the active mesh; refine the result by picking"""
+
+    bl_idname = "realy.auto_keypoints"
+    bl_label = "Auto-place Keypoints"
+    bl_options = {"REGISTER", "UNDO"}
+
+    realy_data: StringProperty(name="REALY data", subtype="DIR_PATH", default="",
+                               description="REALY's data/ folder (empty: the scene's, else $REALY_DATA)")
+
+    def execute(self, context):
+        import json
+        import os
+        import tempfile
+
+        from . import prefs, stage_ops
+        from .realy_build.core.mesh import Mesh
+        from .realy_build.core.obj import write_obj
+
+        try:
+            obj = meshdata.active_mesh(context, "auto-place keypoints")
+            data = self.realy_data or context.scene.realy.realy_data or os.environ.get("REALY_DATA", "")
+            if not data:
+                raise InputError("auto-place needs REALY's data folder (HIFI3D.obj, HIFI3D.txt): set REALY data in the "
+                                 "REALY panel, or $REALY_DATA")
+            V, T = meshdata.check_topology(obj, "auto-place keypoints")
+            command = str(prefs.command_path("realy-eval"))
+            with tempfile.TemporaryDirectory(prefix="realy-keypoints-") as tmp:
+                tmp = Path(tmp)
+                write_obj(tmp / "template.obj", Mesh(V, T), precision=9)
+                stage_ops.run_command([command, "keypoints", "--template", str(tmp / "template.obj"), "--template_dir",
+                                       bpy.path.abspath(data), "--out", str(tmp / "keypoints.txt"),
+                                       "--report", str(tmp / "report.json"), "--quiet"], timeout=900)
+                n = load_onto(obj, tmp / "keypoints.txt")
+                report = json.loads((tmp / "report.json").read_text(encoding="utf-8"))
+        except (InputError, OSError, ValueError) as exc:
+            return meshdata.report_error(self, exc)
+        obj["realy_kp_source"] = "realy-eval keypoints"
+        bad = report.get("summary", {}).get("unreliable", [])
+        if bad:
+            self.report({"WARNING"}, f"REALY: check keypoints {', '.join(map(str, bad))} (unreliable)")
+        self.report({"INFO"}, f"REALY: {n} keypoints placed automatically on {obj.name} "
+                              f"(wrap error {report.get('wrap', {}).get('wrap_error_mm', float('nan')):.3f} mm)")
+        return {"FINISHED"}
+
+
+CLASSES = (REALY_OT_new_keypoints, REALY_OT_auto_keypoints, REALY_OT_load_keypoints,
+           REALY_OT_save_keypoints, REALY_OT_mirror_keypoint,
            REALY_OT_snap_keypoints)
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

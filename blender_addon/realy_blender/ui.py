@@ -190,6 +190,7 @@ class REALY_PT_keypoints(_Panel, bpy.types.Panel):
         else:
             layout.label(text="No keypoints yet: load a file, or pick", icon="INFO")
         col = layout.column(align=True)
+        button(col, "realy.auto_keypoints", "Auto-place (realy-eval keypoints)", "AUTO")
         button(col, "realy.pick_keypoints", "Pick on Surface", "RESTRICT_SELECT_OFF")
         row = col.row(align=True)
         button(row, "realy.mirror_keypoint", "Mirror", "MOD_MIRROR")

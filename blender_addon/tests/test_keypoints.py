@@ -162,3 +162,33 @@ def test_new_keypoints_and_edit_mode(tmp_path):
     assert bpy.ops.realy.save_keypoints(filepath=str(tmp_path / "k.txt")) == {"FINISHED"}
     assert obj.mode == "EDIT"
     assert json.loads((tmp_path / "k.txt").read_text()) == json.loads(kp_file.read_text())
+
+
+@pytest.mark.slow
+def test_auto_place_runs_realy_eval_keypoints(monkeypatch):
+    """The Keypoints panel's Auto button runs ``realy-eval keypoints`` in the suite's environment on
+    the active mesh and loads its 85 keypoints into the slots, near REALY's own FLAME.txt."""
+    from addon_helpers import ROOT
+
+    env = ROOT / ".venv"
+    if not (env / "bin" / "realy-eval").is_file():
+        pytest.fail(f"the suite's environment {env} has no bin/realy-eval (run scripts/setup.sh)")
+    monkeypatch.setenv("REALY_SUITE_ENV", str(env))
+    monkeypatch.delenv("REALY_DATA", raising=False)
+    obj, kp_file = import_template("FLAME")
+    bpy.context.scene.realy.realy_data = ""
+    with pytest.raises(RuntimeError, match="REALY's data folder"):
+        bpy.ops.realy.auto_keypoints()
+    monkeypatch.setenv("REALY_DATA", str(REALY_DATA))
+    assert bpy.ops.realy.auto_keypoints() == {"FINISHED"}
+    assert len(obj.realy.slots) == 85 and all(s.placed for s in obj.realy.slots)
+    tri, w, xyz = meshdata.keypoints_of(obj)
+    mesh = read_obj(anchor("realy_data", "FLAME.obj"))
+    ref = read_keypoint_definition(kp_file, mesh.faces).evaluate(mesh.vertices, mesh.faces)
+    mm = 90.0 / np.linalg.norm(ref[36] - ref[45])
+    from realy_blender.realy_build.core.keypoints import BarycentricKeypoints
+
+    got = BarycentricKeypoints(tri, w).evaluate(mesh.vertices, mesh.faces)
+    assert np.abs(got - xyz).max() < 1e-4  # the slots' points are their triangles' points
+    d = np.linalg.norm(got - ref, axis=1) * mm
+    assert np.median(d[17:68]) < 2.6, np.median(d[17:68])
