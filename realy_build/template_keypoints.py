@@ -28,8 +28,9 @@ suite's own stages, with HIFI3D (whose keypoints REALY defines) as the reference
    within ``mask_distance_mm``; one comma-separated line of 0/1.
 
 Every keypoint is checked: its distance to the wrapped HIFI3D point (far means the template's
-surface is not where HIFI3D's is: a hole, a different shape), whether it was pulled onto the edge
-of a hole or the border, whether its triangle is non-manifold: such keypoints are named in a
+surface is not where HIFI3D's is: a hole, a different shape), whether it lies on the edge of a
+hole or the border (within 0.5 mm; HIFI3D has surface all around each of its keypoints), whether
+its triangle is non-manifold: such keypoints are named in a
 warning and marked in the report. Keypoints on the frontal silhouette (the surface turned more
 than 75 degrees from the view: the jaw) are listed too: iBUG places them by the 2D outline.
 
@@ -73,7 +74,6 @@ JAW = tuple(range(17))
 WRAP_PREWARP_SMOOTHING = 1.0
 WRAP_LANDMARK_WEIGHT = 1.0
 SILHOUETTE_DEG = 75.0  # a keypoint whose surface turns further than this from the frontal view
-PULLED_MM = 0.5  # a keypoint near an open edge and this far from HIFI3D's point was pulled onto the edge
 
 
 @dataclass(frozen=True)
@@ -82,13 +82,15 @@ class KeypointOptions:
     resolution: int = 512  # the alignment's frontal images
     mask_distance_mm: float = 5.0  # a vertex is in the face mask within this distance of HIFI3D's face
     unreliable_mm: float = 2.0  # a keypoint farther than this from the wrapped HIFI3D point is unreliable
-    hole_mm: float = 3.0  # a keypoint this close to an open edge and pulled onto it is unreliable
+    # a keypoint this close to an open edge is unreliable: HIFI3D has surface all around each of its
+    # keypoints (its only open edge is 120 mm away or more), so there the template lacks surface
+    edge_mm: float = 0.5
 
     def check(self) -> KeypointOptions:
         from .core.guard import check_number
 
         check_number(self.resolution, "resolution", minimum=64, integer=True)
-        for name in ("mask_distance_mm", "unreliable_mm", "hole_mm"):
+        for name in ("mask_distance_mm", "unreliable_mm", "edge_mm"):
             check_number(getattr(self, name), name, minimum=0.0, min_open=True)
         return self
 
@@ -117,9 +119,7 @@ def mesh_problems(mesh: Mesh, path, subject: str) -> tuple[np.ndarray, list[str]
     if not np.isfinite(mesh.vertices).all():
         raise InputError("the template has non-finite vertex coordinates", path, subject)
     faces = mesh.faces
-    tri = mesh.vertices[faces]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    good = area2 > 0
+    good = good_faces(mesh)
     if not good.any():
         raise InputError("every triangle of the template is degenerate (zero area)", path, subject)
     piece = largest_piece(faces, mesh.n_vertices, good)
@@ -127,9 +127,9 @@ def mesh_problems(mesh: Mesh, path, subject: str) -> tuple[np.ndarray, list[str]
     n_pieces = connected_components(faces[good], mesh.n_vertices)[1][faces[good, 0]]
     n_pieces = np.unique(n_pieces).size
     if n_pieces > 1:
-        warnings.append(f"the template has {n_pieces} connected pieces: keypoints go on the largest "
-                        f"({int(piece.sum())} of {mesh.n_faces} triangles); the others (eyeballs, teeth, ...) are "
-                        "not used")
+        warnings.append(f"the template has {n_pieces} connected pieces: keypoints go on one, the largest "
+                        f"({int(piece.sum())} of {mesh.n_faces} triangles) unless the face is found on another; the "
+                        "others (eyeballs, teeth, ...) are not used")
     if piece.sum() < 100:
         raise InputError(f"the template's largest piece has only {int(piece.sum())} triangles (a face template "
                          "has thousands)", path, subject)
@@ -140,6 +140,23 @@ def mesh_problems(mesh: Mesh, path, subject: str) -> tuple[np.ndarray, list[str]
         warnings.append(f"the template is non-manifold ({int((counts > 2).sum())} edges shared by more than two "
                         "triangles): keypoints on those triangles are marked unreliable")
     return piece, warnings
+
+
+def good_faces(mesh: Mesh) -> np.ndarray:
+    """The triangles of non-zero area."""
+    tri = mesh.vertices[mesh.faces]
+    return np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) > 0
+
+
+def face_piece(mesh: Mesh, good: np.ndarray, landed_faces: np.ndarray) -> np.ndarray:
+    """The connected piece (of the ``good`` faces) that most of ``landed_faces`` belong to."""
+    sel = np.flatnonzero(good)
+    _, labels = connected_components(mesh.faces[sel], mesh.n_vertices)
+    face_label = labels[mesh.faces[:, 0]]
+    best = np.bincount(face_label[landed_faces]).argmax()
+    out = np.zeros(mesh.n_faces, dtype=bool)
+    out[sel[face_label[sel] == best]] = True
+    return out
 
 
 def _open_edge_vertices(faces: np.ndarray) -> np.ndarray:
@@ -192,15 +209,30 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
     say("aligning the template to HIFI3D's frame (render, detect, lift, solve)")
     settings = AlignSettings(detector=options.detector, shaded=True, resolution=options.resolution)
     detector = get_detector(options.detector)
+    hint = ("" if init_landmarks is not None else
+            "; if the face is a small part of a larger scene or body, crop the mesh to the head or give "
+            "--init-landmarks")
     try:
         try:
             aligned_res = align_scan(sub, mesh_path, hifi.template, settings, init_landmarks=init_landmarks,
                                      detector=detector, subject=subject, log=say, cache_dir=cache_dir)
         except AlignmentError as exc:
-            hint = ("" if init_landmarks is not None else
-                    "; if the face is a small part of a larger scene or body, crop the mesh to the head or give "
-                    "--init-landmarks")
-            raise AlignmentError(exc.problem + hint, exc.path, exc.subject) from None
+            if (piece == good_faces(mesh)).all():  # one piece: nowhere else to look
+                raise AlignmentError(exc.problem + hint, exc.path, exc.subject) from None
+            # the largest piece is not the face (a floor, a body beside the head): all pieces, then the
+            # face's piece is the one the detector's landmarks land on
+            warned("no face on the largest piece: aligning the whole mesh")
+            whole = Mesh(mesh.vertices, mesh.faces[good_faces(mesh)])
+            try:
+                aligned_res = align_scan(whole, mesh_path, hifi.template, settings, init_landmarks=init_landmarks,
+                                         detector=detector, subject=subject, log=say, cache_dir=cache_dir)
+            except AlignmentError as exc2:
+                raise AlignmentError(exc2.problem + hint, exc2.path, exc2.subject) from None
+            landed = SurfaceQuery(aligned_res.transform.apply(whole.vertices), whole.faces).closest(
+                aligned_res.transform.apply(aligned_res.lifted.points)).faces
+            piece = face_piece(mesh, good_faces(mesh), np.flatnonzero(good_faces(mesh))[landed])
+            piece_faces = np.flatnonzero(piece)
+            sub = Mesh(mesh.vertices, mesh.faces[piece])
         T = aligned_res.transform
         aligned = Mesh(T.apply(mesh.vertices), mesh.faces)
         aligned_sub = Mesh(aligned.vertices, sub.faces)
@@ -260,8 +292,8 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
         r = []
         if dist_mm[k] > options.unreliable_mm:
             r.append(f"{dist_mm[k]:.1f} mm from the wrapped HIFI3D point")
-        if edge_mm[k] < options.hole_mm and dist_mm[k] > PULLED_MM:
-            r.append("pulled to the edge of a hole or the border")
+        if edge_mm[k] < options.edge_mm:
+            r.append("on the edge of a hole or the border")
         if nonmanifold[k]:
             r.append("on a non-manifold triangle")
         reasons.append(r)
@@ -434,7 +466,7 @@ Written (all or nothing; nothing is written when a step fails):
                silhouette and open-edge checks; the alignment, the wrap error, timings
 
 Keypoints farther than 2 mm from the wrapped HIFI3D point (the template has no surface where
-HIFI3D has: a hole, another shape), pulled onto the edge of a hole, or on non-manifold triangles
+HIFI3D has: a hole, another shape), on the edge of a hole or the border, or on non-manifold triangles
 are named in a warning; jaw points on the frontal silhouette are listed too. Check them in the
 figure, or refine them in Blender (the REALY add-on's Keypoints panel opens the file; its
 "Auto-place" button runs this command).
@@ -479,7 +511,7 @@ def build_parser():
 
 
 def run(args) -> int:
-    from .align import check_init_landmarks
+    from .align import AlignmentError, check_init_landmarks
     from .core import guard
     from .core.console import working_on
     from .core.keypoints import read_ljson, read_points
@@ -508,8 +540,13 @@ def run(args) -> int:
             p = guard.check_input_file(args.init_landmarks, "initial landmarks (--init-landmarks)", subject)
             init = read_ljson(p, subject) if p.suffix.lower() == ".ljson" else read_points(p, subject)
             init = check_init_landmarks(init, load_template("hifi3d", data_dir), p, subject)
-        result = transfer_keypoints(mesh, template, data_dir, KeypointOptions(
-            detector=args.detector, mask_distance_mm=args.mask_distance_mm), init_landmarks=init, subject=subject)
+        try:
+            result = transfer_keypoints(mesh, template, data_dir, KeypointOptions(
+                detector=args.detector, mask_distance_mm=args.mask_distance_mm), init_landmarks=init,
+                subject=subject)
+        except AlignmentError as exc:  # no face, no convergence: the step failed, not the input's format
+            log.error("%s; nothing written", exc.line())
+            return 1
         written = write_outputs(result, Path(args.out), args.face_mask and Path(args.face_mask),
                                 args.plot and Path(args.plot), args.report and Path(args.report), title=subject)
     s = result.report["summary"]

@@ -157,26 +157,48 @@ def test_flame_face_mask_report_and_figure(flame_run):
 
 @pytest.fixture(scope="module")
 def hifi_run(tmp_path_factory):
+    """HIFI3D run as if it were a new topology, with a hole 12 mm across cut where its nose tip is."""
     _need_data()
     pytest.importorskip("bpy")
     pytest.importorskip("mediapipe")
+    from realy_build.core.obj import read_obj, write_obj
+
     out = tmp_path_factory.mktemp("kp_hifi")
-    code = _run(["--template", REALY_DATA / "HIFI3D.obj", "--template_dir", REALY_DATA, "--out", out / "HIFI3D.txt",
-                 "--quiet"])
-    return SimpleNamespace(code=code, txt=out / "HIFI3D.txt")
+    mesh = read_obj(REALY_DATA / "HIFI3D.obj")
+    ref = official_points(REALY_DATA / "HIFI3D.obj", REALY_DATA / "HIFI3D.txt")
+    mm = 90.0 / np.linalg.norm(ref[36] - ref[45])
+    keep = np.linalg.norm(mesh.vertices[mesh.faces].mean(axis=1) - ref[30], axis=1) * mm > 6.0
+    write_obj(out / "holed.obj", Mesh(mesh.vertices, mesh.faces[keep]))
+    code = _run(["--template", out / "holed.obj", "--template_dir", REALY_DATA, "--out", out / "holed.txt",
+                 "--report", out / "holed.json"])
+    return SimpleNamespace(code=code, out=out, keep=np.flatnonzero(keep), ref=ref, mm=mm)
 
 
 @pytest.mark.slow
-def test_hifi3d_onto_itself_gives_back_its_own_keypoints(hifi_run):
-    """The reference topology, run as if it were new: the wrap of HIFI3D onto itself must give
-    back REALY's HIFI3D.txt."""
+def test_hifi3d_onto_itself_gives_back_its_own_keypoints_and_names_those_at_a_hole(hifi_run):
+    """The reference topology run as if it were new: away from the hole, wrapping HIFI3D onto
+    itself must give back REALY's HIFI3D.txt (to a fraction of a millimetre); the keypoint at the
+    hole is carried onto its edge, and the warning and the report name it."""
     assert hifi_run.code == 0
-    auto = official_points(REALY_DATA / "HIFI3D.obj", hifi_run.txt)
-    ref = official_points(REALY_DATA / "HIFI3D.obj", REALY_DATA / "HIFI3D.txt")
-    mm = 90.0 / np.linalg.norm(ref[36] - ref[45])
-    d = np.linalg.norm(auto - ref, axis=1) * mm
-    assert np.median(d[list(EVALUATED)]) < 0.5, np.median(d[list(EVALUATED)])
-    assert d[list(EVALUATED)].max() < 2.0
+    holed_v, holed_t = _obj_fan(hifi_run.out / "holed.obj")
+    rows = json.loads((hifi_run.out / "holed.txt").read_text())
+    t = np.array([r[0] for r in rows])
+    b = np.array([[r[1], r[2]] for r in rows])
+    corners = holed_v[holed_t[t]]
+    auto = b[:, :1] * corners[:, 0] + b[:, 1:] * corners[:, 1] + (1 - b.sum(1, keepdims=True)) * corners[:, 2]
+    d = np.linalg.norm(auto - hifi_run.ref, axis=1) * hifi_run.mm
+    rep = json.loads((hifi_run.out / "holed.json").read_text())
+    bad = set(rep["summary"]["unreliable"])
+    assert 30 in bad and any("edge of a hole" in r for r in rep["keypoints"][30]["unreliable"])
+    assert any("30 (" in w for w in rep["warnings"] if "may be unreliable" in w), rep["warnings"]
+    assert not bad & {36, 39, 42, 45, 48, 54}  # far from the hole: not flagged
+    away = np.linalg.norm(hifi_run.ref - hifi_run.ref[30], axis=1) * hifi_run.mm > 25.0  # off the holed nose
+    fine = [k for k in EVALUATED if k not in bad and away[k]]
+    assert len(fine) >= 40
+    # measured: median 0.62 mm, max 2.9 (intact HIFI3D: 0.10 / 0.86 mm; the hole moves the alignment a
+    # little); a wrong correspondence is tens of millimetres off
+    assert np.median(d[fine]) < 1.0, np.median(d[fine])
+    assert d[fine].max() < 4.0, d[fine].max()
 
 
 # ------------------------------------------------------------------------------- fast: checks
@@ -293,21 +315,23 @@ def test_help_explains_the_command(capsys):
         assert word in out
 
 
-@pytest.mark.slow
-def test_no_face_found_is_one_line_and_writes_nothing(tmp_path, capsys):
-    """A sphere has no face from any direction: exit 1, one line with the hint, nothing written."""
+def test_no_face_found_is_exit_1_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    """When the alignment finds no face (the real search is tests/test_align.py's
+    test_no_face_from_any_orientation_fails_clearly): exit 1, one line with the hint, nothing
+    written."""
     _need_data()
-    pytest.importorskip("bpy")
     pytest.importorskip("mediapipe")
-    import trimesh
-
+    import realy_build.align as align
     from realy_build.core.obj import write_obj
 
-    ball = trimesh.creation.icosphere(subdivisions=3)
-    write_obj(tmp_path / "ball.obj", Mesh(np.asarray(ball.vertices), np.asarray(ball.faces)))
+    def no_face(scan, path, *a, **k):
+        raise align.AlignmentError("no face found by mediapipe from any of 72 candidate orientations", path, "ball")
+
+    monkeypatch.setattr(align, "align_scan", no_face)
+    write_obj(tmp_path / "ball.obj", _grid(20))
     code = _run(["--template", tmp_path / "ball.obj", "--template_dir", REALY_DATA, "--out", tmp_path / "ball.txt",
-                 "--plot", tmp_path / "ball.png", "--quiet"])
+                 "--plot", tmp_path / "ball.png", "--face-mask", tmp_path / "m.txt", "--quiet"])
     assert code == 1
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if "realy-eval keypoints" in ln]
-    assert len(err) == 1 and "ball" in err[0] and "crop the mesh" in err[0], err
+    assert len(err) == 1 and "ball" in err[0] and "crop the mesh" in err[0] and "nothing written" in err[0], err
     assert sorted(os.listdir(tmp_path)) == ["ball.obj"]

@@ -170,6 +170,8 @@ def test_auto_place_runs_realy_eval_keypoints(monkeypatch):
     the active mesh and loads its 85 keypoints into the slots, near REALY's own FLAME.txt."""
     from addon_helpers import ROOT
 
+    if bpy.app.version < (4, 0, 0):  # the same operator code as under the wheel; the 3.4 run has auto_masks
+        pytest.skip("run under the bpy wheel only: it is a 30 s subprocess")
     env = ROOT / ".venv"
     if not (env / "bin" / "realy-eval").is_file():
         pytest.fail(f"the suite's environment {env} has no bin/realy-eval (run scripts/setup.sh)")
