@@ -301,3 +301,39 @@ def test_an_output_that_is_a_broken_link_is_named_so(tmp_path):
     link.symlink_to(tmp_path / "nowhere")
     with pytest.raises(UsageError, match="broken symbolic link"):
         guard.check_output_dir(link)
+
+
+def test_remove_now_removes_a_staging_folder_that_is_still_being_written(tmp_path):
+    """The render's signal watcher removes the staging folder while Blender may still write views
+    into it (and Blender makes a missing output folder again): nothing is left."""
+    import contextlib
+    import threading
+    import time
+
+    from realy_build.core.fileio import remove_now
+
+    stage = tmp_path / f".james.partial-{os.getpid()}"
+    stage.mkdir()
+    stop = threading.Event()
+
+    def writer():
+        k = 0
+        while not stop.is_set():
+            with contextlib.suppress(OSError):
+                stage.mkdir(exist_ok=True)  # as Blender's image writer does
+                (stage / f"view_{k:05d}.png").write_bytes(b"x" * 1000)
+            k += 1
+            time.sleep(0.002)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    time.sleep(0.05)
+    try:
+        gone = remove_now(stage)
+        stop.set()
+    finally:
+        stop.set()
+        t.join()
+    assert gone
+    # whatever the writer made after remove_now returned is its own; the folder remove_now saw is gone
+    assert not (tmp_path / f".james.old-{os.getpid()}").exists()

@@ -11,6 +11,7 @@ import re
 import shutil
 import stat
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,30 @@ def remove_stale_staging(folder: str | Path) -> list[Path]:
                 path.unlink()
         removed.append(path)
     return removed
+
+
+def remove_now(folder: str | Path, tries: int = 50) -> bool:
+    """Remove a staging folder that another thread of this process may still be writing into (the
+    render's signal watcher, while Blender writes a view): renamed first to the name an old output
+    of this process takes, so that no new file can land in it by its path, then deleted, again while
+    anything is left (a file created between listing and removal). Returns whether it is gone."""
+    folder = Path(folder)
+    target = folder
+    m = _STAGING.match(folder.name)
+    if m is not None:
+        aside = folder.with_name(folder.name[:m.start("tag")] + f"old-{m['pid']}")
+        try:
+            os.rename(folder, aside)
+            target = aside
+        except OSError:
+            pass
+    for _ in range(tries):
+        for path in {target, folder}:  # (Blender makes a missing output folder again when it saves)
+            shutil.rmtree(path, ignore_errors=True)
+        if not (os.path.lexists(target) or os.path.lexists(folder)):
+            return True
+        time.sleep(0.01)
+    return False
 
 
 def _sweep_once(folder: Path) -> None:

@@ -17,7 +17,6 @@ import argparse
 import contextlib
 import logging
 import os
-import shutil
 import signal
 import socket
 import sys
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 from ..core.console import Parser, logging_as, run_command
+from ..core.fileio import remove_now
 from ..core.guard import number_type
 from ..render_config import load_config
 from .plan import MAX_SEED
@@ -121,8 +121,8 @@ def exit_promptly_during_render(prog: str):
         PENDING_SIGNALS.append(signum)  # raised again by cycles_render if Blender swallows the handler's
         while not done.is_set():
             if IN_CYCLES.is_set():
-                for folder in list(ACTIVE_STAGING):
-                    shutil.rmtree(folder, ignore_errors=True)
+                for folder in list(ACTIVE_STAGING):  # Blender may be writing a view into it right now
+                    remove_now(folder)
                 with contextlib.suppress(Exception):
                     sys.stderr.write(f"{prog}: stopped by signal {signum} during a render; nothing half-written "
                                      "was kept\n")
