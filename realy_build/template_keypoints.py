@@ -53,7 +53,14 @@ import numpy as np
 from . import provenance
 from .core.errors import InputError
 from .core.face import face_frame
-from .core.geometry import SurfaceQuery, boundary_edges, connected_components, largest_piece
+from .core.geometry import (
+    SurfaceQuery,
+    boundary_edges,
+    connected_components,
+    largest_piece,
+    nonmanifold_edges,
+    nonmanifold_faces,
+)
 from .core.keypoints import KEYPOINT_NAMES, BarycentricKeypoints, format_barycentric
 from .core.mesh import Mesh
 
@@ -133,11 +140,9 @@ def mesh_problems(mesh: Mesh, path, subject: str) -> tuple[np.ndarray, list[str]
     if piece.sum() < 100:
         raise InputError(f"the template's largest piece has only {int(piece.sum())} triangles (a face template "
                          "has thousands)", path, subject)
-    keys = np.sort(np.stack([faces[piece][:, [0, 1]], faces[piece][:, [1, 2]], faces[piece][:, [2, 0]]]
-                            ).reshape(-1, 2), axis=1)
-    _, counts = np.unique(keys, axis=0, return_counts=True)
-    if (counts > 2).any():
-        warnings.append(f"the template is non-manifold ({int((counts > 2).sum())} edges shared by more than two "
+    n_nonmanifold = len(nonmanifold_edges(faces[piece]))
+    if n_nonmanifold:
+        warnings.append(f"the template is non-manifold ({n_nonmanifold} edges shared by more than two "
                         "triangles): keypoints on those triangles are marked unreliable")
     return piece, warnings
 
@@ -164,21 +169,16 @@ def _open_edge_vertices(faces: np.ndarray) -> np.ndarray:
     return np.unique(boundary_edges(faces))
 
 
-def _nonmanifold_faces(faces: np.ndarray) -> np.ndarray:
-    keys = np.sort(np.stack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=1), axis=2).reshape(-1, 2)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    return (counts[inv.ravel()] > 2).reshape(-1, 3).any(axis=1)
-
-
 # ---------------------------------------------------------------------------------- pipeline
 
 
 def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptions | None = None,
                        init_landmarks: np.ndarray | None = None, subject: str | None = None,
-                       log_fn=None, warn=None, cache_dir=None) -> TemplateKeypoints:
+                       log_fn=None, warn=None, cache_dir=None, init_landmarks_path=None) -> TemplateKeypoints:
     """REALY's keypoints and face mask on ``mesh`` (see the module's docstring). Raises a one-line
-    :class:`InputError` / :class:`~realy_build.align.AlignmentError` when it cannot."""
-    from .align import AlignmentError, AlignSettings, align_scan, detect_around, template_targets
+    :class:`InputError` / :class:`~realy_build.align.AlignmentError` when it cannot.
+    ``init_landmarks_path`` names the file ``init_landmarks`` came from, in messages."""
+    from .align import AlignmentError, AlignSettings, align_scan, check_init_landmarks, detect_around, template_targets
     from .core.nicp import NicpStage
     from .data import load_template_inputs
     from .landmarks import get_detector
@@ -203,6 +203,8 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
     sub = Mesh(mesh.vertices, mesh.faces[piece])
     hifi = load_template_inputs("hifi3d", None, realy_data, None)
     facial = face_part_mask(hifi.mesh, hifi.masks, hifi.mm_per_unit)
+    if init_landmarks is not None:
+        init_landmarks = check_init_landmarks(init_landmarks, hifi.template, init_landmarks_path, subject)
     times["read"] = time.perf_counter() - t0
 
     t = time.perf_counter()
@@ -217,20 +219,20 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
             aligned_res = align_scan(sub, mesh_path, hifi.template, settings, init_landmarks=init_landmarks,
                                      detector=detector, subject=subject, log=say, cache_dir=cache_dir)
         except AlignmentError as exc:
-            if (piece == good_faces(mesh)).all():  # one piece: nowhere else to look
+            good = good_faces(mesh)
+            if (piece == good).all():  # one piece: nowhere else to look
                 raise AlignmentError(exc.problem + hint, exc.path, exc.subject) from None
             # the largest piece is not the face (a floor, a body beside the head): all pieces, then the
             # face's piece is the one the detector's landmarks land on
             warned("no face on the largest piece: aligning the whole mesh")
-            whole = Mesh(mesh.vertices, mesh.faces[good_faces(mesh)])
+            whole = Mesh(mesh.vertices, mesh.faces[good])
             try:
                 aligned_res = align_scan(whole, mesh_path, hifi.template, settings, init_landmarks=init_landmarks,
                                          detector=detector, subject=subject, log=say, cache_dir=cache_dir)
             except AlignmentError as exc2:
                 raise AlignmentError(exc2.problem + hint, exc2.path, exc2.subject) from None
-            landed = SurfaceQuery(aligned_res.transform.apply(whole.vertices), whole.faces).closest(
-                aligned_res.transform.apply(aligned_res.lifted.points)).faces
-            piece = face_piece(mesh, good_faces(mesh), np.flatnonzero(good_faces(mesh))[landed])
+            # the lifted landmarks' triangles are triangles of `whole`
+            piece = face_piece(mesh, good, np.flatnonzero(good)[aligned_res.lifted.faces])
             piece_faces = np.flatnonzero(piece)
             sub = Mesh(mesh.vertices, mesh.faces[piece])
         T = aligned_res.transform
@@ -286,7 +288,7 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
         edge_mm = cKDTree(aligned.vertices[edge_verts]).query(cp.points)[0] * mm
     else:
         edge_mm = np.full(len(carried), np.inf)
-    nonmanifold = _nonmanifold_faces(aligned_sub.faces)[cp.faces]
+    nonmanifold = nonmanifold_faces(aligned_sub.faces)[cp.faces]
     reasons = []
     for k in range(len(carried)):
         r = []
@@ -511,12 +513,11 @@ def build_parser():
 
 
 def run(args) -> int:
-    from .align import AlignmentError, check_init_landmarks
+    from .align import AlignmentError
     from .core import guard
     from .core.console import working_on
     from .core.keypoints import read_ljson, read_points
     from .core.mesh import read_mesh
-    from .data import load_template
 
     template = guard.check_input_file(args.template, "template mesh (--template)", usage=False)
     data_dir = guard.check_input_dir(args.template_dir, "REALY's data folder (--template_dir)", usage=False)
@@ -539,11 +540,10 @@ def run(args) -> int:
         if args.init_landmarks is not None:
             p = guard.check_input_file(args.init_landmarks, "initial landmarks (--init-landmarks)", subject)
             init = read_ljson(p, subject) if p.suffix.lower() == ".ljson" else read_points(p, subject)
-            init = check_init_landmarks(init, load_template("hifi3d", data_dir), p, subject)
         try:
             result = transfer_keypoints(mesh, template, data_dir, KeypointOptions(
                 detector=args.detector, mask_distance_mm=args.mask_distance_mm), init_landmarks=init,
-                subject=subject)
+                subject=subject, init_landmarks_path=args.init_landmarks)
         except AlignmentError as exc:  # no face, no convergence: the step failed, not the input's format
             log.error("%s; nothing written", exc.line())
             return 1

@@ -32,6 +32,13 @@ def _need_data():
         pytest.skip("REALY anchor data not present")
 
 
+def _need_pipeline():
+    """The real command: the anchors, Blender (bpy) and MediaPipe."""
+    _need_data()
+    pytest.importorskip("bpy")
+    pytest.importorskip("mediapipe")
+
+
 def _run(argv) -> int:
     from realy_build.cli import realy_eval
 
@@ -82,9 +89,7 @@ def official_mask(path: Path, n_vertices: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def flame_run(tmp_path_factory):
-    _need_data()
-    pytest.importorskip("bpy")
-    pytest.importorskip("mediapipe")
+    _need_pipeline()
     out = tmp_path_factory.mktemp("kp_flame")
     files = {k: out / f"FLAME{s}" for k, s in (("txt", ".txt"), ("mask", "_mask.txt"), ("png", ".png"),
                                                ("json", ".json"))}
@@ -158,9 +163,7 @@ def test_flame_face_mask_report_and_figure(flame_run):
 @pytest.fixture(scope="module")
 def hifi_run(tmp_path_factory):
     """HIFI3D run as if it were a new topology, with a hole 12 mm across cut where its nose tip is."""
-    _need_data()
-    pytest.importorskip("bpy")
-    pytest.importorskip("mediapipe")
+    _need_pipeline()
     from realy_build.core.obj import read_obj, write_obj
 
     out = tmp_path_factory.mktemp("kp_hifi")
@@ -335,3 +338,17 @@ def test_no_face_found_is_exit_1_one_line_and_writes_nothing(tmp_path, capsys, m
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if "realy-eval keypoints" in ln]
     assert len(err) == 1 and "ball" in err[0] and "crop the mesh" in err[0] and "nothing written" in err[0], err
     assert sorted(os.listdir(tmp_path)) == ["ball.obj"]
+
+
+def test_init_landmarks_of_the_wrong_count_are_one_line(tmp_path, capsys):
+    """--init-landmarks is checked against HIFI3D's keypoints (68 or 85 rows) before any render."""
+    _need_data()
+    from realy_build.core.obj import write_obj
+
+    write_obj(tmp_path / "MY.obj", _grid(20))
+    (tmp_path / "init.txt").write_text("0 0 0\n" * 10)
+    assert _run(["--template", tmp_path / "MY.obj", "--template_dir", REALY_DATA, "--out", tmp_path / "MY.txt",
+                 "--init-landmarks", tmp_path / "init.txt"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "init.txt" in err[0] and "wrong landmark count" in err[0], err
+    assert sorted(os.listdir(tmp_path)) == ["MY.obj", "init.txt"]

@@ -136,6 +136,21 @@ def boundary_edges(faces: np.ndarray) -> np.ndarray:
     return _decode(uniq[counts == 1], n)
 
 
+def nonmanifold_edges(faces: np.ndarray) -> np.ndarray:
+    """Edges used by more than two triangles (sorted, smaller index first)."""
+    keys, n = _edge_keys(faces)
+    uniq, counts = np.unique(keys, return_counts=True)
+    return _decode(uniq[counts > 2], n)
+
+
+def nonmanifold_faces(faces: np.ndarray) -> np.ndarray:
+    """Boolean mask of the triangles with an edge that more than two triangles use."""
+    keys, _ = _edge_keys(faces)
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    # _edge_keys lists every triangle's (0, 1) edges, then its (1, 2), then its (2, 0) ones
+    return (counts[inv.ravel()] > 2).reshape(3, -1).any(axis=0)
+
+
 def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """Boolean mask of vertices on a boundary edge."""
     mask = np.zeros(n_vertices, dtype=bool)
