@@ -72,6 +72,12 @@ class AlignSettings:
     candidate_resolution: int = 320  # pixels of the automatic start's candidate views
     candidate_samples: int = 8  # Cycles samples of a candidate view
     candidate_denoise: bool = False  # (8 samples, no denoising: 0.2 s a view instead of 0.45 s)
+    # stop at the first candidate view with a clear face (the detector's candidate_accept_score)
+    # instead of rendering all 24 (the iterations refine the pose from any clear start)
+    candidate_early_stop: bool = True
+    # a candidate view whose landmarks fit the template this well (median, mm) is a plausible start;
+    # the best-scoring plausible one is taken (a face-only scan seen from behind is not plausible)
+    start_residual_mm: float = 6.0
     fill: float = 0.55  # fraction of the image the template's keypoints span in the frontal view
     focal: float = 2.44  # focal length in image widths (REALY: 2500 px at 1024)
     max_iterations: int = 10
@@ -104,7 +110,7 @@ class AlignSettings:
         for name in ("fill", "min_inlier_fraction"):
             check_number(getattr(self, name), name, minimum=0.0, maximum=1.0, min_open=True)
         for name in ("focal", "tol_rotation_deg", "tol_translation_mm", "tol_scale", "outlier_k",
-                     "max_median_residual_mm", "scan_mm_per_unit"):
+                     "max_median_residual_mm", "scan_mm_per_unit", "start_residual_mm"):
             check_number(getattr(self, name), name, minimum=0.0, min_open=True)
         check_number(self.outlier_floor_mm, "outlier_floor_mm", minimum=0.0)
         if self.samples is not None:
@@ -584,7 +590,8 @@ def _start(scan, scan_path, template, settings, init_landmarks, detector, target
         T = umeyama(lm, template.keypoints[:n], with_scale=True)
         return T, {"kind": "landmarks", "points": n}
     tried = 0
-    best = None
+    best = None  # ((plausible, score), detection, camera, fit, residual mm)
+    t_mm = _template_mm_per_unit(template)[0]
     for diagonal in (False, True):
         for cam in candidate_cameras(scan.vertices, settings, diagonal):
             tried += 1
@@ -592,17 +599,24 @@ def _start(scan, scan_path, template, settings, init_landmarks, detector, target
                                                denoise=settings.candidate_denoise))
             if det is None or det.n != detector.n_points or det.score < detector.candidate_min_score:
                 continue
-            if best is None or det.score > best[0].score:
-                best = (det, cam)
-        if best is not None:
+            # a face-only scan seen from behind is a hollow mask, and detectors find a face there too: its
+            # landmarks fit the template's 3D points 13-15 mm apart (median), a front view's 1-3 mm
+            lifted = lift(cam, det.points, query)
+            fit = robust_similarity(lifted.points, targets.points, targets.use, settings.outlier_k, 0.0)
+            res_mm = float(np.median(fit.residuals[targets.use])) * t_mm
+            key = (res_mm <= settings.start_residual_mm, det.score)
+            if best is None or key > best[0]:
+                best = (key, det, cam, fit, res_mm)
+            if settings.candidate_early_stop and key[0] and det.score >= detector.candidate_accept_score:
+                break
+        if best is not None and best[0][0]:
             break
     if best is None:
         raise AlignmentError(f"no face found by {detector.name} from any of {tried} candidate orientations",
                              scan_path, subject)
-    det, cam = best
-    lifted = lift(cam, det.points, query)
-    fit = robust_similarity(lifted.points, targets.points, targets.use, settings.outlier_k, 0.0)
-    return fit.transform, {"kind": "automatic", "candidates": tried, "best_score": round(det.score, 4)}
+    (_, score), det, cam, fit, res_mm = best
+    return fit.transform, {"kind": "automatic", "candidates": tried, "best_score": round(score, 4),
+                           "start_residual_mm": round(res_mm, 3)}
 
 
 def _loop(scan, scan_path, template, settings, init_landmarks, detector, targets, tcam, query, scene, subject, log,

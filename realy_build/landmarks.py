@@ -85,6 +85,9 @@ class Detector:
     brows: tuple[int, ...] = ()  # eyebrow points: guessed from the shape on an untextured render
     candidate_min_score = 0.0  # the automatic start ignores candidate views scoring below this
     face_min_score = 0.0  # a frontal render of the aligned scan must score at least this
+    # the automatic start stops at the first candidate view scoring this much (a clear, upright face:
+    # the iterations refine the pose from any such start); infinite: every candidate is tried
+    candidate_accept_score = float("inf")
 
     def detect(self, rgb: np.ndarray) -> Detection | None:  # pragma: no cover - interface
         raise NotImplementedError
@@ -115,6 +118,9 @@ class MediaPipeDetector(Detector):
     # 0.87-0.91 shaded and 0.95 textured.
     candidate_min_score = 0.5
     face_min_score = 0.8
+    # above every faceless shape's and every side view's score seen (0.66-0.68); a frontal view of a
+    # shaded synthetic scan scores 0.93 (BENCHMARKS.md, "realy-build run")
+    candidate_accept_score = 0.9
 
     def __init__(self, min_confidence: float = 0.3):
         try:
