@@ -285,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.subjects if (args.subjects is not None or args.bench is not None) else pc.N_SUBJECTS
     # the synthetic case depends on these files (the region masks are generated from the template)
     project_files = {str(f.relative_to(pc.REPO)): hashlib.sha256(f.read_bytes()).hexdigest()
-                     for f in (pc.REPO / "realy_build" / "synth.py", pc.REPO / "realy_build" / "template_masks.py",
+                     for f in (*sorted((pc.REPO / "realy_build" / "synth").glob("*.py")),
+                               pc.REPO / "realy_build" / "template_masks.py",
                                Path(__file__).resolve().parent / "parity_case.py")}
     t0 = time.perf_counter()
     root, ids, pred_dirs = pc.build_case(work, n, usable, args.seed, args.density, args.realy_data, bench=args.bench)
