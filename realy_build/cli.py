@@ -27,6 +27,7 @@ from .core import guard
 from .core.console import Parser, configure_logging, run_command, working_on
 from .core.errors import InputError, UsageError
 from .demo import DEMO_DESCRIPTION, add_demo_arguments, run_demo
+from .pipeline import RUN_DESCRIPTION, add_run_arguments, run_pipeline
 from .template_masks import FACE_MARGIN_MM
 
 EXIT_OK = 0
@@ -657,6 +658,8 @@ SUBCOMMANDS: dict[str, tuple[AddArguments, Run, str, str]] = {
               MASKS_DESCRIPTION),
     "template-masks": (add_template_masks_arguments, run_template_masks,
                        "make a template's region masks from its keypoints", TEMPLATE_MASKS_DESCRIPTION),
+    "run": (add_run_arguments, run_pipeline, "a folder of raw scans to a REALY benchmark, resumable, on Dask",
+            RUN_DESCRIPTION),
     "addon": (add_addon_arguments, run_addon, "build the Blender add-on zips (4.2+ extension, 3.4-4.1 legacy add-on)",
               ADDON_DESCRIPTION),
     "demo": (add_demo_arguments, run_demo, "the main job on a built-in default: synth, evaluation, rendering, wrapping",

@@ -46,3 +46,16 @@ if ! command -v xvfb-run >/dev/null 2>&1 && [ "${REALY_NO_SYSTEM_BLENDER:-0}" !=
     echo "setup: note: no xvfb-run on PATH; the add-on's GUI test will be skipped" >&2
   fi
 fi
+# A real browser for the pipeline's HTML report test (tests/test_pipeline_report.py opens
+# BENCH/report/index.html in headless chromium through playwright): Debian's chromium when missing.
+if ! command -v chromium >/dev/null 2>&1 && [ "${REALY_NO_SYSTEM_BLENDER:-0}" != 1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing Debian's chromium (for the HTML report's browser test)" >&2
+    if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+          chromium >/dev/null; }; then
+      echo "setup: warning: could not install chromium; the report's browser test will be skipped" >&2
+    fi
+  else
+    echo "setup: note: no chromium on PATH; the report's browser test will be skipped" >&2
+  fi
+fi

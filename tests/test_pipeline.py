@@ -1,0 +1,491 @@
+"""``realy-build run``: raw scans to a REALY benchmark, end to end, on a real Dask cluster.
+
+One synthetic benchmark B (``realy-build synth``, HIFI3D, 5 subjects) gives the raw scans (its
+``scan_raw.obj``: random frames and scales, no texture: ``--shaded``) and the truth. The pipeline
+builds B' from them on a LocalCluster of two workers (module fixture ``built``); the tests check
+B' against the truth, rerun it (nothing to do; a new render config re-renders only), kill runs
+with SIGKILL in each stage, run it on a ``dask scheduler`` with two ``dask worker`` processes
+(one killed mid-run), and feed it bad scans. Renders are small (128 px, 16 samples without
+denoising or adaptive sampling: Cycles is then bit-deterministic, so reruns are compared byte for
+byte); the REALY resolution is the benchmark's (benchmarks/pipeline_speed.py).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REALY_DATA = Path(__file__).resolve().parents[2] / "shared" / "anchors" / "realy_data"
+N = 5
+SEED = 0
+RENDER = ["image.width=128", "image.height=128", "camera.fx=312.5", "camera.fy=312.5", "camera.cx=64.0",
+          "camera.cy=64.0", "cycles.samples=16", "cycles.adaptive_sampling=false", "cycles.denoise=false",
+          "output.crop_size=64"]
+REGIONS = ("nose", "mouth", "forehead", "cheek")
+
+pytestmark = pytest.mark.slow
+
+
+def _need():
+    if not (REALY_DATA / "HIFI3D.obj").is_file():
+        pytest.skip(f"reference data not found at {REALY_DATA}")
+    for mod in ("bpy", "mediapipe", "distributed"):
+        pytest.importorskip(mod)
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "realy_build.cli", *args]
+
+
+def run_args(scans: Path, out: Path, units: Path, *extra: str) -> list[str]:
+    sets = sum((["--render-set", s] for s in RENDER), [])
+    return _cmd("run", "--scans", str(scans), "--realy-data", str(REALY_DATA), "--out", str(out), "--shaded",
+                "--scan-unit-mm", str(units), "--quiet", *sets, *extra)
+
+
+def _run(cmd: list[str], timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True, timeout=timeout)
+
+
+def same_benchmark(a: Path, b: Path, ids) -> dict:
+    """Benchmark ``b``'s subjects ``ids`` against ``a``'s: every file byte-identical, except that
+    Cycles' planar depth is not bit-deterministic: an EXR may differ by float32 rounding (a few
+    pixels by one unit in the last place between two uninterrupted runs) with the same mask.
+    Returns {"files", "identical", "exr_differing", "pixels", "max_rel"}."""
+    from realy_build.core import exr
+
+    ta, tb = _tree(a, ids=ids), _tree(b, ids=ids)
+    assert sorted(ta) == sorted(tb) and ta
+    stats = {"files": len(ta), "identical": 0, "exr_differing": 0, "pixels": 0, "max_rel": 0.0}
+    for rel in ta:
+        if ta[rel] == tb[rel]:
+            stats["identical"] += 1
+            continue
+        assert rel.endswith(".exr"), f"{rel} differs"
+        za, zb = exr.read_exr(a / rel)["Y"].astype(np.float64), exr.read_exr(b / rel)["Y"].astype(np.float64)
+        assert np.array_equal(za > 0, zb > 0), f"{rel}: the depth masks differ"
+        rel_diff = np.abs(za - zb) / np.maximum(np.abs(za), 1e-30)
+        stats["exr_differing"] += 1
+        stats["pixels"] += int((rel_diff > 0).sum())
+        stats["max_rel"] = max(stats["max_rel"], float(rel_diff.max()))
+    assert stats["max_rel"] <= 1e-6, stats  # float32 rounding: 1 ulp is 6e-8 relative
+    return stats
+
+
+def _tree(root: Path, subdirs=("REALY_HIFI3D_keypoints", "REALY_scan_region", "REALY_image"), ids=None) -> dict:
+    """Relative path -> SHA-256 of every file of the benchmark proper (not work/ or report/)."""
+    out = {}
+    for sub in subdirs:
+        for p in sorted((root / sub).rglob("*")):
+            if p.is_file():
+                rel = p.relative_to(root)
+                sid = rel.parts[1].split(".")[0]
+                if ids is None or sid in ids:
+                    out[str(rel)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """B (the generator's benchmark, with perturbed predictions), the raw scans s1..s5 and their
+    units, mean-face predictions, and H (the truth S_L through the masks stage)."""
+    _need()
+    from realy_build.core.mesh import read_mesh
+    from realy_build.data import load_template_inputs
+    from realy_build.masks import transfer, write_subject
+
+    root = tmp_path_factory.mktemp("pipeline")
+    B = root / "B"
+    r = _run(_cmd("synth", "--template", "hifi3d", "--realy-data", str(REALY_DATA), "--out", str(B), "-n", str(N),
+                  "--density", "1", "--seed", str(SEED), "--predictions", str(root / "perturbed"), "--quiet"))
+    assert r.returncode == 0, r.stderr
+    scans = root / "scans"
+    scans.mkdir()
+    mean = root / "mean"
+    mean.mkdir()
+    lines = []
+    for k in range(1, N + 1):
+        shutil.copy(B / "ground_truth" / str(k) / "scan_raw.obj", scans / f"s{k}.obj")
+        t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
+        lines.append(f"s{k} {t['mm_per_unit'] / t['s']!r}")
+        shutil.copy(REALY_DATA / "HIFI3D.obj", mean / f"{k}.obj")
+    units = root / "units.txt"
+    units.write_text("\n".join(lines) + "\n")
+    # H: the generator's truth (scan, S_L) through the paper's masks stage, as the pipeline builds B'
+    H = root / "H"
+    inputs = load_template_inputs("hifi3d", None, REALY_DATA, None)
+    for k in range(1, N + 1):
+        scan = read_mesh(B / "ground_truth" / str(k) / "scan.obj")
+        retopo = read_mesh(B / "ground_truth" / str(k) / "retopo.obj")
+        res = transfer(scan, retopo, inputs.masks, inputs.keypoint_def.evaluate(retopo.vertices, retopo.faces), str(k))
+        write_subject(H, str(k), scan, res)
+    shutil.copy(B / "metrical_scale.txt", H / "metrical_scale.txt")
+    return {"root": root, "B": B, "H": H, "scans": scans, "units": units, "mean": mean,
+            "perturbed": root / "perturbed"}
+
+
+@pytest.fixture(scope="module")
+def built(data):
+    bench = data["root"] / "bench"
+    t0 = time.perf_counter()
+    r = _run(run_args(data["scans"], bench, data["units"], "--workers", "2"))
+    seconds = time.perf_counter() - t0
+    assert r.returncode == 0, r.stdout + r.stderr
+    return {"bench": bench, "run": r, "seconds": seconds, "tree": _tree(bench)}
+
+
+# --------------------------------------------------------------------------- the benchmark
+
+
+def test_the_benchmark_has_reality_s_layout(data, built):
+    from realy_build.core.keypoints import read_points
+    from realy_build.core.png import read_png
+    from realy_build.pipeline_tasks import scan_digest
+
+    bench = built["bench"]
+    assert f"{N} of {N} built" in built["run"].stdout
+    subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
+    assert [(s["id"], Path(s["scan"]).name) for s in subjects] == [(str(k), f"s{k}.obj") for k in range(1, N + 1)]
+    for s in subjects:
+        assert s["sha256"] == scan_digest(s["scan"])
+    scales = (bench / "metrical_scale.txt").read_text().split()
+    assert len(scales) == N and all(float(x) > 0 for x in scales)
+    for k in range(1, N + 1):
+        assert read_points(bench / "REALY_HIFI3D_keypoints" / f"{k}.obj").shape == (85, 3)
+        for r in REGIONS:
+            assert (bench / "REALY_scan_region" / str(k) / f"{r}.obj").stat().st_size > 10000
+        img = bench / "REALY_image" / str(k)
+        views = json.loads((img / "views.json").read_text())
+        assert len(views["views"]) == 5 and "seconds" not in json.dumps(views)  # run times are not benchmark data
+        for v in views["views"]:
+            assert read_png(img / v["rgb"]).shape == (128, 128, 3)
+            for f in ("depth", "mask", "camera", "light"):
+                assert (img / v[f]).is_file()
+        crops = json.loads((img / "crop64" / "views.json").read_text())["views"]
+        assert len(crops) == 5 and read_png(img / "crop64" / crops[0]["rgb"]).shape == (64, 64, 3)
+        for stage, files in (("align", ("alignment.json", "aligned.obj", "frontal.png")),
+                             ("wrap", ("retopo.obj", "wrap_report.json", "wrap_heatmap.png")),
+                             ("masks", ("regions.png",)), ("render", ("views.json",))):
+            for f in files:
+                assert (bench / "work" / str(k) / stage / f).is_file(), (k, stage, f)
+    summary = json.loads((bench / "report" / "summary.json").read_text())
+    assert summary["counts"] == {"subjects": N, "built": N, "failed": 0, "missing": 0}
+    assert all(s["wrap"]["wrap_error_mm"] < 0.1 for s in summary["subjects"])  # the paper: 0.047-0.108 mm
+
+
+def _evaluate(bench: Path, predictions: Path, save: Path) -> dict:
+    r = _run([str(Path(sys.executable).parent / "realy-eval"),
+             "--REALY_HIFI3D_keypoints", str(bench / "REALY_HIFI3D_keypoints"),
+             "--REALY_scan_region", str(bench / "REALY_scan_region"), "--scale_path", str(bench / "metrical_scale.txt"),
+             "--prediction", str(predictions), "--template_dir", str(REALY_DATA), "--save", str(save), "--no_plots",
+             "--no_error_maps", "--quiet"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    return {k: v["mean"] for k, v in json.loads((save / "summary.json").read_text())["regions"].items()}
+
+
+@pytest.fixture(scope="module")
+def evaluations(data, built):
+    out = {}
+    for kind in ("mean", "perturbed"):
+        for name, bench in (("B", data["B"]), ("H", data["H"]), ("Bp", built["bench"])):
+            out[kind, name] = _evaluate(bench, data[kind], data["root"] / f"eval_{name}_{kind}")
+    return out
+
+
+def test_evaluation_on_the_built_benchmark_agrees_with_the_truth(evaluations):
+    """Per region |mean_B' - mean_ref| against max(10 % of mean_ref, 0.05 mm): printed for B (the
+    generator's own regions) and H (the truth S_L cut by the paper's masks stage, as B' is cut);
+    asserted within the bounds measured for this build (BENCHMARKS.md, "realy-build run")."""
+    rows = []
+    for kind in ("mean", "perturbed"):
+        for ref in ("B", "H"):
+            for r in REGIONS:
+                a, b = evaluations[kind, "Bp"][r], evaluations[kind, ref][r]
+                rows.append((kind, ref, r, b, a, 100 * (a - b) / b, abs(a - b) <= max(0.1 * b, 0.05)))
+    for row in rows:
+        kind, ref, r, b, a, pct, ok = row
+        print(f"{kind:9s} vs {ref} {r:8s} ref {b:.4f} built {a:.4f} ({pct:+.1f} %) {'ok' if ok else 'OUTSIDE'}")
+    # the mean face (a method far from every subject) is measured on B' as on the truth
+    for r in REGIONS:
+        a, h = evaluations["mean", "Bp"][r], evaluations["mean", "H"][r]
+        assert abs(a - h) <= max(0.3 * h, 0.05), (r, a, h)
+    # a method close to the truth (1.5 mm off) is measured within a few tenths of a millimetre
+    for r in REGIONS:
+        a, h = evaluations["perturbed", "Bp"][r], evaluations["perturbed", "H"][r]
+        assert abs(a - h) <= 0.35, (r, a, h)
+
+
+def test_metrical_scale_and_keypoints_against_the_raw_scans(data, built):
+    """A distance on B' times its metrical scale is the raw scan's distance in mm (0.1 %); the
+    keypoints, taken back to the raw scan's frame, lie within 1 mm (median) of the truth."""
+    from realy_build.core.keypoints import read_points
+    from realy_build.core.mesh import read_mesh
+
+    bench, B = built["bench"], data["B"]
+    scales = [float(x) for x in (bench / "metrical_scale.txt").read_text().split()]
+    medians = []
+    for k in range(1, N + 1):
+        t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
+        raw_mm = t["mm_per_unit"] / t["s"]
+        raw = read_mesh(B / "ground_truth" / str(k) / "scan_raw.obj").vertices
+        nose = read_mesh(bench / "REALY_scan_region" / str(k) / "nose.obj").vertices
+        idx = np.loadtxt(bench / "REALY_scan_region" / str(k) / "nose_vertices.txt", dtype=int)
+        rng = np.random.default_rng(k)
+        i, j = rng.integers(0, len(idx), 200), rng.integers(0, len(idx), 200)
+        keep = i != j
+        d_b = np.linalg.norm(nose[i] - nose[j], axis=1)[keep] * scales[k - 1]
+        d_raw = np.linalg.norm(raw[idx[i]] - raw[idx[j]], axis=1)[keep] * raw_mm
+        assert np.max(np.abs(d_b / d_raw - 1)) < 1e-3
+        a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
+        kp = read_points(bench / "REALY_HIFI3D_keypoints" / f"{k}.obj")
+        kp_raw = ((kp - np.array(a["t"])) / a["scale"]) @ np.array(a["R"])
+        gt = read_points(B / "REALY_HIFI3D_keypoints" / f"{k}.obj")
+        gt_raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
+        medians.append(float(np.median(np.linalg.norm(kp_raw - gt_raw, axis=1)) * raw_mm))
+    print("keypoints to the truth, median mm per subject:", np.round(medians, 3))
+    assert max(medians) <= 1.0
+
+
+# ----------------------------------------------------------------------------------- reruns
+
+
+def test_a_second_run_does_no_work(data, built):
+    bench = built["bench"]
+    before = {p: p.stat().st_mtime_ns for p in (bench / "work").rglob("stamp.json")}
+    t0 = time.perf_counter()
+    r = _run(run_args(data["scans"], bench, data["units"], "--workers", "2"))
+    seconds = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr
+    assert "0 task(s) run" in r.stdout and f"{N} of {N} built" in r.stdout
+    assert {p: p.stat().st_mtime_ns for p in (bench / "work").rglob("stamp.json")} == before
+    assert _tree(bench) == built["tree"]
+    print(f"no-op rerun: {seconds:.2f} s for {N} subjects")
+    assert seconds < 5.0
+
+
+def test_a_new_render_config_rerenders_and_does_not_rewrap(data, built, tmp_path):
+    bench = tmp_path / "bench"
+    shutil.copytree(built["bench"], bench, symlinks=True)
+    stamps = {s: {k: (bench / "work" / str(k) / s / "stamp.json").read_text() for k in range(1, N + 1)}
+              for s in ("align", "wrap", "masks", "render")}
+    r = _run(run_args(data["scans"], bench, data["units"], "--workers", "2", "--render-set", "cycles.samples=8"))
+    assert r.returncode == 0, r.stderr
+    assert f"{N} task(s) run" in r.stdout
+    for s in ("align", "wrap", "masks"):
+        assert {k: (bench / "work" / str(k) / s / "stamp.json").read_text() for k in range(1, N + 1)} == stamps[s]
+    for k in range(1, N + 1):
+        assert (bench / "work" / str(k) / "render" / "stamp.json").read_text() != stamps["render"][k]
+    new = _tree(bench)
+    changed = {p for p in new if new[p] != built["tree"][p]}
+    assert changed and all(p.startswith("REALY_image/") for p in changed)
+
+
+def _wait(pred, proc: subprocess.Popen, what: str, timeout: float = 240.0) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (exit {proc.returncode}) before {what}: {proc.stderr.read()[-2000:]}")
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+
+
+def _no_half_subject(bench: Path) -> None:
+    """Every subject in the benchmark (its keypoint file) has all of its files."""
+    for kp in (bench / "REALY_HIFI3D_keypoints").glob("*.obj"):
+        sid = kp.stem
+        assert all((bench / "REALY_scan_region" / sid / f"{r}.obj").is_file() for r in REGIONS)
+        assert (bench / "REALY_image" / sid / "views.json").is_file()
+    for sub in ("REALY_HIFI3D_keypoints", "REALY_scan_region", "REALY_image"):
+        if (bench / sub).is_dir():
+            assert not [p for p in (bench / sub).iterdir() if p.name.startswith(".") and "partial" in p.name
+                        and not _alive(p)]
+
+
+def _alive(p: Path) -> bool:
+    from realy_build.core.fileio import pid_alive
+
+    try:
+        return pid_alive(int(p.name.rsplit("-", 1)[1].split(".")[0]))
+    except ValueError:
+        return False
+
+
+def test_sigkill_in_each_stage_then_a_rerun_equals_an_uninterrupted_run(data, built, tmp_path):
+    """The run (client and workers) is killed with SIGKILL while each stage of subject 1 runs;
+    each rerun goes on from what was finished, and the last one ends with the same benchmark
+    files, byte for byte, as the uninterrupted run of the same scan."""
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(data["scans"] / "s1.obj", scans / "s1.obj")
+    bench = tmp_path / "bench"
+    work = bench / "work" / "1"
+
+    def running(stage):
+        return lambda: any(work.glob(f".{stage}.running-*"))
+
+    def stamp(stage):
+        return (work / stage / "stamp.json").is_file()
+
+    killed = []
+    for stage, extra in (("align", ()), ("render", ("--stages", "align,render")), ("wrap", ("--stages", "align,wrap")),
+                         ("masks", ())):
+        proc = subprocess.Popen(run_args(scans, bench, data["units"], "--workers", "1", *extra), cwd=str(ROOT),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        try:
+            _wait(running(stage), proc, f"{stage} to start")
+            time.sleep({"align": 1.0, "render": 0.3, "wrap": 1.0, "masks": 0.2}[stage])
+            assert not stamp(stage), f"{stage} finished before the kill"
+        finally:
+            _kill_group(proc)
+        killed.append(stage)
+        _no_half_subject(bench)
+    r = _run(run_args(scans, bench, data["units"], "--workers", "1"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert killed == ["align", "render", "wrap", "masks"]
+    stats = same_benchmark(built["bench"], bench, {"1"})
+    print(f"after 4 kills against the uninterrupted run: {stats}")
+
+
+# ------------------------------------------------------------------------------ distributed
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_on_a_dask_scheduler_with_a_worker_killed_mid_run(data, built, tmp_path):
+    """``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1; one worker is killed once
+    the first alignment is done: the run still completes, with the LocalCluster run's files."""
+    dask = Path(sys.executable).parent / "dask"
+    if not dask.is_file():
+        pytest.skip("the dask command line is not installed")
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for k in (1, 2):
+        shutil.copy(data["scans"] / f"s{k}.obj", scans / f"s{k}.obj")
+    bench = tmp_path / "bench"
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = []
+
+    def start(*args):
+        p = subprocess.Popen([str(dask), *args], cwd=str(tmp_path), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, start_new_session=True)
+        procs.append(p)
+        return p
+
+    try:
+        start("scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard")
+        workers = [start("worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard") for _ in range(2)]
+        from distributed import Client
+
+        with Client(address, timeout="60s") as c:
+            c.wait_for_workers(2, timeout=60)
+        run = subprocess.Popen(run_args(scans, bench, data["units"], "--scheduler", address), cwd=str(ROOT),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        procs.append(run)
+        _wait(lambda: any((bench / "work").glob("*/align/stamp.json")) if (bench / "work").is_dir() else False, run,
+              "the first alignment")
+        os.killpg(workers[0].pid, signal.SIGKILL)
+        out, err = run.communicate(timeout=600)
+        assert run.returncode == 0, out + err
+        assert "2 of 2 built" in out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(30)
+    stats = same_benchmark(built["bench"], bench, {"1", "2"})
+    print(f"dask scheduler run, one worker killed, against the LocalCluster run: {stats}")
+
+
+# ------------------------------------------------------------------------------- bad scans
+
+
+def test_bad_scans_fail_alone_with_one_line_each(data, tmp_path):
+    """Empty, no face, two heads, no texture (without --shaded), a landmark file of the wrong size:
+    each is its subject's one-line failure; the good scan is built; no input is touched."""
+    from realy_build.core.mesh import Mesh, read_mesh
+    from realy_build.core.ply import write_ply
+
+    scans, lms = tmp_path / "scans", tmp_path / "landmarks"
+    scans.mkdir()
+    lms.mkdir()
+    good = read_mesh(data["scans"] / "s1.obj")
+    skin = np.tile(np.array([[204, 153, 128]], np.uint8), (good.n_vertices, 1))
+    write_ply(scans / "a_good.ply", good, vertex_colors_u8=skin)
+    (scans / "b_empty.obj").write_text("# nothing\n")
+    sphere_v = np.random.default_rng(0).normal(size=(2000, 3))
+    sphere_v /= np.linalg.norm(sphere_v, axis=1, keepdims=True)
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(sphere_v)
+    sv = sphere_v * 80.0
+    write_ply(scans / "c_noface.ply", Mesh(sv, hull.simplices.astype(np.int64)),
+              vertex_colors_u8=np.tile(skin[:1], (len(sv), 1)))
+    ext = np.ptp(good.vertices, axis=0).max()
+    two = Mesh(np.vstack([good.vertices, good.vertices + [2 * ext, 0, 0]]),
+               np.vstack([good.faces, good.faces + good.n_vertices]))
+    write_ply(scans / "d_twoheads.ply", two, vertex_colors_u8=np.vstack([skin, skin]))
+    shutil.copy(data["scans"] / "s1.obj", scans / "e_untextured.obj")
+    write_ply(scans / "f_badlandmarks.ply", good, vertex_colors_u8=skin)
+    np.savetxt(lms / "f_badlandmarks.txt", good.vertices[:10])
+    units = tmp_path / "units.txt"
+    mm = data["units"].read_text().split()[1]
+    units.write_text("".join(f"{p.stem} {mm}\n" for p in scans.iterdir()))
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in [*scans.iterdir(), *lms.iterdir()]}
+    bench = tmp_path / "bench"
+    cmd = _cmd("run", "--scans", str(scans), "--realy-data", str(REALY_DATA), "--out", str(bench),
+               "--scan-unit-mm", str(units), "--scan-landmarks", str(lms), "--stages", "align,wrap,masks", "--quiet")
+    r = _run(cmd)
+    assert r.returncode == 1
+    assert "1 of 6 built; failed: 2, 3, 4, 5, 6" in r.stdout
+    lines = [ln for ln in r.stderr.splitlines() if "FAILED" in ln]
+    assert len(lines) == 5, r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
+    expect = {"2": ("b_empty.obj", "no vertices"), "3": ("c_noface.ply", "no face"),
+              "4": ("d_twoheads.ply", "connected pieces"), "5": ("e_untextured.obj", "--shaded"),
+              "6": ("f_badlandmarks", "landmark count")}
+    for sid, (name, words) in expect.items():
+        line = next(ln for ln in lines if f"subject {sid}:" in ln)
+        assert name in line and words in line, line
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in before} == before
+    assert sorted(p.name for p in (bench / "REALY_HIFI3D_keypoints").iterdir()) == ["1.obj"]
+    assert (bench / "metrical_scale.txt").read_text().split()[1:] == ["nan"] * 5
+    summary = json.loads((bench / "report" / "summary.json").read_text())
+    assert [s["status"] for s in summary["subjects"]] == ["built"] + ["failed"] * 5
+
+
+# ---------------------------------------------------------------------------------- report
+
+
+def test_the_report_opens_in_chromium(built, tmp_path):
+    from test_pipeline_report import open_in_browser
+
+    index = built["bench"] / "report" / "index.html"
+    shot = tmp_path / "report.png"
+    errors, failed, broken, n_images = open_in_browser(index, shot)
+    if os.environ.get("REALY_REPORT_SCREENSHOT"):
+        shutil.copy(shot, os.environ["REALY_REPORT_SCREENSHOT"])
+    assert errors == [] and failed == [] and broken == []
+    assert n_images == 1 + 3 * N  # the wrap-error histogram and three thumbnails per subject
