@@ -335,10 +335,20 @@ def _client(args):
         except (OSError, TimeoutError) as exc:
             raise UsageError(f"--scheduler: cannot reach {args.scheduler} ({' '.join(str(exc).split())[:200]})") \
                 from None
+    import dask
+
+    # Dask starts each worker process with one BLAS / OpenMP thread (with fewer workers than cores the
+    # stages' numerics take the cores left over) and with MALLOC_TRIM_THRESHOLD_ set, which turns off
+    # glibc's adaptive mmap threshold: every large numpy array is then mapped and unmapped anew, and
+    # the stages ran 20-50 % slower in a worker than in a plain loop. Its statistical profiler
+    # (a stack sample every 10 ms, under the GIL) is off too.
+    threads = max(1, (os.cpu_count() or 1) // args.workers)
+    dask.config.set({"distributed.nanny.pre-spawn-environ": {k: threads for k in (
+                        "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+                     "distributed.worker.profile.enabled": False})
     dashboard = ":0" if importlib.util.find_spec("bokeh") is not None else None
     cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                           dashboard_address=dashboard, silence_logs=logging.ERROR,
-                           worker_dashboard_address=None)
+                           dashboard_address=dashboard, silence_logs=logging.ERROR, worker_dashboard_address=None)
     return Client(cluster), cluster
 
 

@@ -483,28 +483,31 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def _copy_tree(src: Path, dst: Path, drop_timing: bool = False) -> None:
+def _copy_tree(src: Path, dst: Path, bench: Path | None = None) -> None:
     """``src`` into the new folder ``dst`` (hard links where possible); hidden files and stamps are
-    left out; with ``drop_timing`` the JSON files lose their ``seconds`` entries (run times are not
-    part of a benchmark: two builds give identical files)."""
+    left out. With ``bench``, JSON files are rewritten for the benchmark: without their
+    ``seconds`` entries (run times) and with paths inside ``bench`` made relative to it, so that
+    two builds of a scan give identical files wherever they are."""
     dst.mkdir(parents=True, exist_ok=True)
     for p in sorted(src.iterdir()):
         if p.name.startswith(".") or p.name == STAMP:
             continue
         if p.is_dir():
-            _copy_tree(p, dst / p.name, drop_timing)
-        elif drop_timing and p.suffix == ".json":
-            (dst / p.name).write_text(json.dumps(_without_timing(json.loads(p.read_text(encoding="utf-8"))),
-                                                 indent=1) + "\n", encoding="utf-8")
+            _copy_tree(p, dst / p.name, bench)
+        elif bench is not None and p.suffix == ".json":
+            doc = _for_benchmark(json.loads(p.read_text(encoding="utf-8")), str(bench) + os.sep)
+            (dst / p.name).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
         else:
             _link_or_copy(p, dst / p.name)
 
 
-def _without_timing(doc):
+def _for_benchmark(doc, prefix: str):
     if isinstance(doc, dict):
-        return {k: _without_timing(v) for k, v in doc.items() if k != "seconds"}
+        return {k: _for_benchmark(v, prefix) for k, v in doc.items() if k != "seconds"}
     if isinstance(doc, list):
-        return [_without_timing(v) for v in doc]
+        return [_for_benchmark(v, prefix) for v in doc]
+    if isinstance(doc, str) and doc.startswith(prefix):
+        return doc[len(prefix):]
     return doc
 
 
@@ -534,7 +537,7 @@ def publish(options: PipelineOptions, sid: str, stages: tuple[str, ...]) -> None
     (bench / KEYPOINT_DIR / f"{sid}.obj").unlink(missing_ok=True)
     if "render" in stages:
         with staged_dir(bench / IMAGE_DIR / sid, owner=PUBLISH_OWNER) as tmp:
-            _copy_tree(stage_dir(options, sid, "render"), tmp, drop_timing=True)
+            _copy_tree(stage_dir(options, sid, "render"), tmp, bench=bench.resolve())
     if "masks" in stages:
         mdir = stage_dir(options, sid, "masks")
         with staged_dir(bench / REGION_DIR / sid, owner=PUBLISH_OWNER) as tmp:

@@ -26,7 +26,7 @@ def _check_outputs(out: Path, n: int) -> dict:
         for s in res["subjects"]:
             for r in REGIONS:
                 assert 0.0 < s["errors_mm"][r] < 10.0
-    assert (out / "benchmark" / "template_masks.png").is_file()
+    assert (out / "truth" / "template_masks.png").is_file()
     return means
 
 
@@ -38,7 +38,7 @@ def test_demo_with_the_hifi3d_template(tmp_path, capsys):
 
     out = tmp_path / "demo"
     assert main(["demo", "--realy-data", str(ANCHORS / "realy_data"), "--out", str(out), "-n", "2",
-                 "--density", "1", "--workers", "1", "--quiet", "--no-render", "--no-wrap"]) == 0
+                 "--density", "1", "--workers", "1", "--quiet", "--no-pipeline"]) == 0
     printed = capsys.readouterr().out
     assert "REALY evaluation (realy protocol): 2 evaluated, 0 failed" in printed
     means = _check_outputs(out, 2)
@@ -60,23 +60,29 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
             "camera.fy=625.0", "camera.cx=128.0", "camera.cy=128.0", "output.crop_size=128"]
     assert main(["demo", "--out", str(out), "-n", "1", "--workers", "1", "--quiet",
                  *sum((["--render-set", x] for x in fast), [])]) == 0
-    assert "template menpo3d" in capsys.readouterr().out
-    views = json.loads((out / "render" / "james" / "views.json").read_text())["views"]
+    printed = capsys.readouterr().out
+    assert "realy-build run: 2 of 2 built" in printed
+    bench = out / "benchmark"
+    subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
+    assert [Path(r["scan"]).name for r in subjects] == ["subject_01.obj", "zz_james.obj"]
+    views = json.loads((bench / "REALY_image" / "2" / "views.json").read_text())["views"]
     assert [v["kind"] for v in views] == ["frontal"] + ["random"] * 4
-    assert all((out / "render" / "james" / v["rgb"]).is_file() for v in views)
+    assert all((bench / "REALY_image" / "2" / v["rgb"]).is_file() for v in views)
     # the real scan aligned from a random pose and scale, then wrapped: the paper's quality range
-    align = json.loads((out / "align" / "james" / "alignment.json").read_text())
-    assert align["converged"] and (out / "align" / "james" / "frontal.png").is_file()
+    align = json.loads((bench / "work" / "2" / "align" / "alignment.json").read_text())
+    assert align["converged"] and (bench / "work" / "2" / "align" / "frontal.png").is_file()
     assert align["iterations"][-1]["median_residual_mm"] < 5.0
     assert abs(align["mm_per_unit"] * 933.0 - 1) < 0.05  # 933 template units per james mm (tests/test_align.py)
-    report = json.loads((out / "wrap" / "james" / "wrap_report.json").read_text())
-    assert "realy-build align" in report["alignment"]["from"]
+    report = json.loads((bench / "work" / "2" / "wrap" / "wrap_report.json").read_text())
     print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")
     assert report["wrap_error_mm"] < 0.2 and not report["flagged"]
-    assert (out / "wrap" / "james" / "wrap_heatmap.png").stat().st_size > 10_000
-    assert sorted(p.name for p in (out / "wrap" / "layout" / "REALY_scan_region" / "james").glob("*.obj")) == \
+    assert (bench / "work" / "2" / "wrap" / "wrap_heatmap.png").stat().st_size > 10_000
+    assert sorted(p.name for p in (bench / "REALY_scan_region" / "2").glob("*.obj")) == \
         ["cheek.obj", "forehead.obj", "mouth.obj", "nose.obj"]
+    assert (bench / "report" / "index.html").is_file()
     _check_outputs(out, 1)
+    # the same predictions evaluated on the exact truth too
+    assert json.loads((out / "eval_truth_mean" / "results.json").read_text())["subjects"][0]["status"] == "ok"
     # the demo's topology files: the template as OBJ with a 68-row barycentric file
     rows = json.loads((out / "topology" / "menpo3d_template.txt").read_text())
     assert len(rows) == 68

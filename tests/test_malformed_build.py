@@ -542,19 +542,20 @@ def _(w, s):
 # ---- demo: its arguments are checked before anything runs
 for _flag, _value in (("-n", "0"), ("--workers", "0"), ("--density", "99"), ("--seed", "-1"), ("--workers", "x")):
     case(f"demo {_flag} {_value}")(
-        lambda w, s, f=_flag, v=_value: Case(["demo", "--out", str(s / "d"), f, v, "--no-render", "--no-align",
-                                               "--no-wrap"], 2, ("must be", "--help")))
+        lambda w, s, f=_flag, v=_value: Case(["demo", "--out", str(s / "d"), f, v, "--no-pipeline"], 2,
+                                             ("must be", "--help")))
 
 
 @case("demo --out an existing file")
 def _(w, s):
-    return Case(["demo", "--realy-data", str(REALY_DATA), "--out", str(_file(s / "afile")), "--no-render"], 2,
+    return Case(["demo", "--realy-data", str(REALY_DATA), "--out", str(_file(s / "afile")), "--no-pipeline"], 2,
                 ("--out exists and is a file",))
 
 
 @case("demo --out the file system root")
 def _(w, s):
-    return Case(["demo", "--realy-data", str(REALY_DATA), "--out", "/", "--no-render"], 2, ("root of the file system",))
+    return Case(["demo", "--realy-data", str(REALY_DATA), "--out", "/", "--no-pipeline"], 2,
+                ("root of the file system",))
 
 
 COMMANDS = ("synth", "wrap", "masks", "align", "demo")

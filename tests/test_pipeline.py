@@ -59,28 +59,77 @@ def _run(cmd: list[str], timeout: float = 900) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True, timeout=timeout)
 
 
+#: two runs' numbers agree this well (relative): the keypoints of two uninterrupted runs of one scan
+#: were 0.5 micrometres (6e-6 relative) apart, every other number closer
+TOLERANCE = 1e-4
+
+
+def _numbers_close(a, b, rel: float) -> float:
+    """The largest relative difference of two parsed JSON documents of the same shape."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b)
+        return max([_numbers_close(a[k], b[k], rel) for k in a] or [0.0])
+    if isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b)
+        return max([_numbers_close(x, y, rel) for x, y in zip(a, b)] or [0.0])
+    if isinstance(a, float) or isinstance(b, float):
+        d = abs(a - b) / max(abs(a), abs(b), 1e-12)
+        assert d <= rel, (a, b)
+        return d
+    assert a == b
+    return 0.0
+
+
 def same_benchmark(a: Path, b: Path, ids) -> dict:
-    """Benchmark ``b``'s subjects ``ids`` against ``a``'s: every file byte-identical, except that
-    Cycles' planar depth is not bit-deterministic: an EXR may differ by float32 rounding (a few
-    pixels by one unit in the last place between two uninterrupted runs) with the same mask.
-    Returns {"files", "identical", "exr_differing", "pixels", "max_rel"}."""
+    """Benchmark ``b``'s subjects ``ids`` against ``a``'s. Cycles is not bit-deterministic here: the
+    alignment's denoised frontal renders move its transform in the 10th digit from one run to
+    another, and the depth EXRs differ by float32 rounding in a few pixels. So: every file has
+    the same name, index lists (region vertices and faces) within 0.2 % (a borderline vertex), the
+    depth masks identical, images within one grey level, every number (OBJ coordinates, JSON,
+    depth) within :data:`TOLERANCE` relative. Returns
+    the counts of identical and differing files and the largest differences."""
     from realy_build.core import exr
+    from realy_build.core.png import read_png
 
     ta, tb = _tree(a, ids=ids), _tree(b, ids=ids)
     assert sorted(ta) == sorted(tb) and ta
-    stats = {"files": len(ta), "identical": 0, "exr_differing": 0, "pixels": 0, "max_rel": 0.0}
+    stats = {"files": len(ta), "identical": 0, "differing": [], "max_rel": 0.0, "max_grey": 0}
     for rel in ta:
         if ta[rel] == tb[rel]:
             stats["identical"] += 1
             continue
-        assert rel.endswith(".exr"), f"{rel} differs"
-        za, zb = exr.read_exr(a / rel)["Y"].astype(np.float64), exr.read_exr(b / rel)["Y"].astype(np.float64)
-        assert np.array_equal(za > 0, zb > 0), f"{rel}: the depth masks differ"
-        rel_diff = np.abs(za - zb) / np.maximum(np.abs(za), 1e-30)
-        stats["exr_differing"] += 1
-        stats["pixels"] += int((rel_diff > 0).sum())
-        stats["max_rel"] = max(stats["max_rel"], float(rel_diff.max()))
-    assert stats["max_rel"] <= 1e-6, stats  # float32 rounding: 1 ulp is 6e-8 relative
+        stats["differing"].append(rel)
+        pa, pb = a / rel, b / rel
+        if rel.endswith(".exr"):
+            za, zb = exr.read_exr(pa)["Y"].astype(np.float64), exr.read_exr(pb)["Y"].astype(np.float64)
+            assert np.array_equal(za > 0, zb > 0), f"{rel}: the depth masks differ"
+            d = float((np.abs(za - zb) / np.maximum(np.abs(za), 1e-30)).max())
+        elif rel.endswith(".png"):
+            grey = int(np.abs(read_png(pa).astype(int) - read_png(pb).astype(int)).max())
+            assert grey <= 1, f"{rel}: {grey} grey levels apart"
+            stats["max_grey"] = max(stats["max_grey"], grey)
+            d = 0.0
+        elif rel.endswith(".json"):
+            d = _numbers_close(json.loads(pa.read_text()), json.loads(pb.read_text()), TOLERANCE)
+        elif rel.endswith(".txt"):  # region vertex / face indices: a borderline vertex may change sides
+            ia, ib = set(pa.read_text().split()), set(pb.read_text().split())
+            assert len(ia ^ ib) <= 0.002 * len(ia), f"{rel}: {len(ia ^ ib)} of {len(ia)} indices differ"
+            stats["index_changes"] = stats.get("index_changes", 0) + len(ia ^ ib)
+            d = 0.0
+        elif rel.endswith(".obj"):
+            la, lb = pa.read_text().splitlines(), pb.read_text().splitlines()
+            va = np.array([[float(t) for t in x.split()[1:]] for x in la if x.startswith("v ")])
+            vb = np.array([[float(t) for t in x.split()[1:]] for x in lb if x.startswith("v ")])
+            if va.shape == vb.shape and [x for x in la if x[:2] != "v "] == [x for x in lb if x[:2] != "v "]:
+                d = float(np.abs(va - vb).max() / np.abs(va).max())
+            else:  # a region that gained or lost a borderline vertex (counted above)
+                assert abs(len(va) - len(vb)) <= 0.002 * len(va), rel
+                d = 0.0
+        else:
+            raise AssertionError(f"{rel} differs")
+        assert d <= TOLERANCE, (rel, d)
+        stats["max_rel"] = max(stats["max_rel"], d)
+    stats["differing"] = len(stats["differing"])
     return stats
 
 
@@ -195,11 +244,33 @@ def _evaluate(bench: Path, predictions: Path, save: Path) -> dict:
     return {k: v["mean"] for k, v in json.loads((save / "summary.json").read_text())["regions"].items()}
 
 
+def _with_true_keypoints(data, built) -> Path:
+    """B' with its keypoint files replaced by the truth's keypoints, carried into B''s frame (raw
+    frame by the generator's transform, then B''s alignment): what the keypoints alone change."""
+    from realy_build.core.keypoints import read_points
+
+    bench = built["bench"]
+    out = data["root"] / "Bp_true_keypoints"
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(bench / "REALY_scan_region", out / "REALY_scan_region")
+    shutil.copy(bench / "metrical_scale.txt", out / "metrical_scale.txt")
+    (out / "REALY_HIFI3D_keypoints").mkdir()
+    for k in range(1, N + 1):
+        t = json.loads((data["B"] / "ground_truth" / str(k) / "transform.json").read_text())
+        a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
+        gt = read_points(data["B"] / "REALY_HIFI3D_keypoints" / f"{k}.obj")
+        raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
+        kp = a["scale"] * raw @ np.array(a["R"]).T + np.array(a["t"])
+        (out / "REALY_HIFI3D_keypoints" / f"{k}.obj").write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in kp))
+    return out
+
+
 @pytest.fixture(scope="module")
 def evaluations(data, built):
     out = {}
     for kind in ("mean", "perturbed"):
-        for name, bench in (("B", data["B"]), ("H", data["H"]), ("Bp", built["bench"])):
+        for name, bench in (("B", data["B"]), ("H", data["H"]), ("Bp", built["bench"]),
+                            ("Bp_true_keypoints", _with_true_keypoints(data, built))):
             out[kind, name] = _evaluate(bench, data[kind], data["root"] / f"eval_{name}_{kind}")
     return out
 
@@ -207,13 +278,18 @@ def evaluations(data, built):
 def test_evaluation_on_the_built_benchmark_agrees_with_the_truth(evaluations):
     """Per region |mean_B' - mean_ref| against max(10 % of mean_ref, 0.05 mm): printed for B (the
     generator's own regions) and H (the truth S_L cut by the paper's masks stage, as B' is cut);
-    asserted within the bounds measured for this build (BENCHMARKS.md, "realy-build run")."""
+    asserted within the bounds measured for this build (BENCHMARKS.md, "realy-build run"). Rows
+    marked * are B' with the truth's keypoints: its regions with the true keypoints."""
     rows = []
     for kind in ("mean", "perturbed"):
         for ref in ("B", "H"):
             for r in REGIONS:
                 a, b = evaluations[kind, "Bp"][r], evaluations[kind, ref][r]
                 rows.append((kind, ref, r, b, a, 100 * (a - b) / b, abs(a - b) <= max(0.1 * b, 0.05)))
+    for kind in ("mean", "perturbed"):  # B' with the true keypoints: what the keypoints alone change
+        for r in REGIONS:
+            a, h = evaluations[kind, "Bp_true_keypoints"][r], evaluations[kind, "H"][r]
+            rows.append((kind, "H", r + "*", h, a, 100 * (a - h) / h, abs(a - h) <= max(0.1 * h, 0.05)))
     for row in rows:
         kind, ref, r, b, a, pct, ok = row
         print(f"{kind:9s} vs {ref} {r:8s} ref {b:.4f} built {a:.4f} ({pct:+.1f} %) {'ok' if ok else 'OUTSIDE'}")
@@ -235,7 +311,7 @@ def test_metrical_scale_and_keypoints_against_the_raw_scans(data, built):
 
     bench, B = built["bench"], data["B"]
     scales = [float(x) for x in (bench / "metrical_scale.txt").read_text().split()]
-    medians = []
+    medians, worst = [], []
     for k in range(1, N + 1):
         t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
         raw_mm = t["mm_per_unit"] / t["s"]
@@ -247,14 +323,16 @@ def test_metrical_scale_and_keypoints_against_the_raw_scans(data, built):
         keep = i != j
         d_b = np.linalg.norm(nose[i] - nose[j], axis=1)[keep] * scales[k - 1]
         d_raw = np.linalg.norm(raw[idx[i]] - raw[idx[j]], axis=1)[keep] * raw_mm
-        assert np.max(np.abs(d_b / d_raw - 1)) < 1e-3
+        worst.append(float(np.max(np.abs(d_b / d_raw - 1))))
+        assert worst[-1] < 1e-3
         a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
         kp = read_points(bench / "REALY_HIFI3D_keypoints" / f"{k}.obj")
         kp_raw = ((kp - np.array(a["t"])) / a["scale"]) @ np.array(a["R"])
         gt = read_points(B / "REALY_HIFI3D_keypoints" / f"{k}.obj")
         gt_raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
         medians.append(float(np.median(np.linalg.norm(kp_raw - gt_raw, axis=1)) * raw_mm))
-    print("keypoints to the truth, median mm per subject:", np.round(medians, 3))
+    print("keypoints to the truth, median mm per subject:", np.round(medians, 3),
+          f"; distances x metrical scale against the raw scan's mm: largest relative difference {max(worst):.2e}")
     assert max(medians) <= 1.0
 
 
