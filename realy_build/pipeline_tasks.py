@@ -282,9 +282,23 @@ def worker_state(bench: str | None = None) -> WorkerState:
     if state is None:
         state = WorkerState()
         worker._realy_state = state
+        _forget_bpy_paths()
         if bench is not None:
             _output_to_log(Path(bench) / "work" / "logs")
     return state
+
+
+def _forget_bpy_paths() -> None:
+    """Drop the bpy wheel's own script folders from ``sys.path`` before this process imports bpy.
+    Importing the wheel puts ``.../bpy/5.0/scripts/modules`` (a ``bpy`` package that needs the
+    wheel's ``_bpy``) on ``sys.path``; a worker spawned by a process that had imported bpy inherits
+    that path, and its own ``import bpy`` would then find the script package instead of the wheel."""
+    import re
+    import sys
+
+    if "bpy" in sys.modules:
+        return
+    sys.path[:] = [p for p in sys.path if not re.search(r"[/\\]bpy[/\\]\d+\.\d+[/\\]scripts", p)]
 
 
 def _output_to_log(folder: Path) -> None:
@@ -346,7 +360,8 @@ def run_stage(stage: str, options: PipelineOptions, subject: Subject, *upstream:
         line = exc.line() if exc.subject is not None else f"subject {subject.id}: {exc.line()}"
         return Outcome(stage, subject.id, "failed", error=line, seconds=time.perf_counter() - t0,
                        worker=_worker_name())
-    except Exception as exc:  # a bug or an unforeseen input: this subject fails, the others go on
+    except (Exception, SystemExit) as exc:  # a bug, an unforeseen input, a missing module: this subject
+        # fails, the others go on (a SystemExit would end the worker, and Dask would retry elsewhere)
         path = write_crash_log(f"realy-build run ({stage})", exc)
         what = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
         return Outcome(stage, subject.id, "failed", error=f"subject {subject.id}: {subject.scan}: {stage}: unexpected "
