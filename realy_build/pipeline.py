@@ -32,6 +32,7 @@ from pathlib import Path
 
 from .core import guard
 from .core.errors import InputError, UsageError
+from .core.layout import KEYPOINT_DIR
 from .pipeline_tasks import (
     DROPPED_LANDMARKS,
     FEW_INLIERS,
@@ -273,8 +274,6 @@ def _published_record(outcomes: dict[str, Outcome], stages) -> dict:
 
 
 def is_published(options: PipelineOptions, sid: str, record: dict) -> bool:
-    from .core.layout import KEYPOINT_DIR
-
     try:
         have = json.loads((Path(options.bench) / "work" / sid / PUBLISHED).read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -523,8 +522,6 @@ def run_pipeline(args: argparse.Namespace) -> int:
     lines = []
     for k in range(1, max(by_id, default=0) + 1):
         stamp = read_stamp(stage_dir(options, str(k), "align"))
-        from .core.layout import KEYPOINT_DIR
-
         ok = stamp is not None and (bench / KEYPOINT_DIR / f"{k}.obj").is_file()
         lines.append(repr(float(stamp["info"]["mm_per_unit"])) if ok else "nan")
     lines += [lines[-1] if lines else "nan"] * max(0, 2 - len(lines))  # the official reader wants 2 lines or more
