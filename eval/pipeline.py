@@ -391,7 +391,7 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
                 stages, with_landmarks, lmk_idx, lmk_tgt = list(protocol.stages_without_landmarks), False, None, None
         deformed = nicp(region.vertices, region.faces, target, stages, landmark_indices=lmk_idx,
                         landmark_targets=lmk_tgt, reject_factor=protocol.reject_factor,
-                        reject_min_distance=protocol.reject_min_distance, solver=backend.solver())
+                        reject_min_distance=protocol.reject_min_distance, solver=backend.solver(block=4))
         corr = pred_query.closest(deformed.vertices)
         vertex_err = np.linalg.norm(corr.points - region.vertices, axis=1) * gt.mm_per_unit
         result.regions[name] = RegionResult(

@@ -228,6 +228,37 @@ def test_reusing_solver_agrees_with_direct_solve():
     assert np.abs(x2 - solve_spd(K1, b)).max() < 1e-5 * np.abs(x1).max()
 
 
+def test_supernodal_cholmod_factor_reuses_its_analysis_and_refuses_an_indefinite_matrix():
+    """The CHOLMOD binding (cvxopt's library through ctypes): the same answers as SuperLU, the
+    symbolic analysis kept for new values on the same pattern, block (METIS) ordering, several
+    right-hand sides at once, and a ValueError, not a crash, for a matrix that is not definite."""
+    import scipy.sparse.linalg as sla
+
+    from realy_build.core.sparse_solve import _Cholmod, _Factor, block_ordering
+
+    if _Cholmod.get() is None:
+        pytest.skip("cvxopt's CHOLMOD is not installed (cholespy is used)")
+    m = grid_mesh(12)
+    M = incidence_matrix(m.faces, m.n_vertices)
+    K = sp.kron((M.T @ M + 0.1 * sp.eye(m.n_vertices)), np.eye(4) + 0.2).tocsr()  # 4x4 blocks
+    rng = np.random.default_rng(2)
+    b = rng.normal(size=(K.shape[0], 3))
+    order = block_ordering(K, 4)
+    assert sorted(order.tolist()) == list(range(K.shape[0])) and (order[1::4] == order[::4] + 1).all()
+    f = _Factor(K, None, 4)
+    np.testing.assert_allclose(f.solve(b), sla.splu(K.tocsc()).solve(b), rtol=1e-9, atol=1e-12)
+    K2 = K.copy()
+    K2.data *= 1.0 + rng.uniform(0, 0.5, K2.nnz) * (K2.indices == np.repeat(np.arange(K2.shape[0]), np.diff(K2.indptr)))
+    f2 = _Factor(K2, f.symbolic, 4)
+    assert f2.symbolic is f.symbolic  # same pattern: analysis kept
+    np.testing.assert_allclose(f2.solve(b[:, 0]), sla.splu(K2.tocsc()).solve(b[:, 0]), rtol=1e-9, atol=1e-12)
+    other = _Factor((K2 + sp.eye(K.shape[0], k=8)).tocsr() + (sp.eye(K.shape[0], k=-8)), f.symbolic, 4)
+    assert other.symbolic is not f.symbolic  # a different pattern is analysed anew
+    indefinite = (K - 10.0 * sp.eye(K.shape[0])).tocsr()
+    with pytest.raises(ValueError, match="not positive definite"):
+        _Factor(indefinite, None, 4)
+
+
 # ---------------------------------------------------------------------------------------- NICP
 
 
@@ -299,7 +330,8 @@ def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
                         stiffness_diag=(2.0, 2.0, 3.0, 2.0), max_steps=1),
               NicpStage(stiffness=20.0, landmark_weight=5.0, landmark_decay=0.9, epsilon=1e-4, max_steps=3)]
     tgt = SurfaceTarget(v + [0.0, 0.0, 0.05], f)
-    fast = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets, solver=ReusingSolver(rtol=1e-12))
+    fast = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets,
+                solver=ReusingSolver(rtol=1e-12, refactor_after=12))
     full = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets, reuse_factorization=False)
     assert fast.steps == full.steps == 4
     np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-8)

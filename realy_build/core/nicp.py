@@ -94,6 +94,57 @@ def _data_block(h: np.ndarray, c: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(4 * n, 4 * n))
 
 
+class _FixedPattern:
+    """The NICP normal matrix ``stiffness**2 * kron(L, diag(G2)) + D^T diag(c) D`` assembled on one
+    fixed pattern (every 4x4 diagonal block full, the Laplacian's pattern elsewhere), so that every
+    step gives the solver the same pattern (its symbolic analysis is kept) and no sparse sum or
+    Kronecker product is formed per step. Values as scipy's ``stiffness**2 * S + _data_block(h, c)``."""
+
+    def __init__(self, L: sp.csr_matrix):
+        L = L.tocsr()
+        L.sort_indices()
+        n = L.shape[0]
+        self.n = n
+        lrow = np.repeat(np.arange(n), np.diff(L.indptr))
+        lcol = L.indices
+        # row 4i+a: the off-diagonal entries (4j+a) of L's row i, then the full block 4i..4i+3, in
+        # column order; L's entries left of the diagonal come first
+        per_row = np.diff(L.indptr) - 1 + 4  # L's off-diagonal entries of the row + the 4x4 block's row
+        counts = np.repeat(per_row, 4)
+        indptr = np.zeros(4 * n + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        n_left = np.zeros(n, dtype=np.int64)  # off-diagonal entries left of the diagonal, per row of L
+        np.add.at(n_left, lrow[lcol < lrow], 1)
+        off = lcol != lrow
+        orow, ocol = lrow[off], lcol[off]
+        n_off = np.diff(L.indptr) - 1  # off-diagonal entries per row of L (every row has its diagonal)
+        rank = np.arange(orow.size) - np.repeat(np.cumsum(n_off) - n_off, n_off)  # index within its row
+        shift = np.where(ocol > orow, 4, 0)  # entries right of the diagonal come after the block
+        a = np.arange(4)
+        # positions of L's off-diagonal entry (i, j) in row 4i+a
+        self._off_pos = (indptr[4 * orow[:, None] + a] + rank[:, None] + shift[:, None])  # (m, 4)
+        self._off_val = L.data[off]
+        diag = L.diagonal()
+        self._diag_val = diag
+        blk = indptr[4 * np.arange(n)[:, None] + a] + n_left[:, None]  # (n, 4): start of the block in row 4i+a
+        self._blk_pos = (blk[:, :, None] + a[None, None, :])  # (n, 4, 4)
+        indices = np.empty(indptr[-1], dtype=np.int32)
+        indices[self._off_pos] = 4 * ocol[:, None] + a
+        indices[self._blk_pos] = (4 * np.arange(n))[:, None, None] + a[None, None, :]
+        self.indptr, self.indices = indptr.astype(np.int32), indices
+        self.shape = (4 * n, 4 * n)
+        self._a = a
+
+    def matrix(self, stiffness2: float, G2: tuple, h: np.ndarray, c: np.ndarray) -> sp.csr_matrix:
+        g = np.asarray(G2, dtype=np.float64)
+        data = np.empty(self.indices.size)
+        data[self._off_pos] = stiffness2 * (self._off_val[:, None] * g)
+        blocks = c[:, None, None] * h[:, :, None] * h[:, None, :]
+        blocks[:, self._a, self._a] += stiffness2 * (self._diag_val[:, None] * g)
+        data[self._blk_pos] = blocks
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
 def _landmark_only_solve(L: sp.csr_matrix, G2: tuple, alpha2: float, landmarks: np.ndarray, c: np.ndarray,
                          h: np.ndarray, rhs_points: np.ndarray) -> np.ndarray | None:
     """Exact solve of a step with no distance term (landmarks and stiffness only), or None.
@@ -156,8 +207,7 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
     n = V0.shape[0]
     M = incidence_matrix(np.asarray(source_faces), n)
     L = (M.T @ M).tocsr()
-    stiffness_cache: dict[tuple, sp.csr_matrix] = {}
-    solver = solver or ReusingSolver(reuse=reuse_factorization)
+    solver = solver or ReusingSolver(reuse=reuse_factorization, block=4)
     if landmark_indices is not None:
         landmark_indices = np.asarray(landmark_indices, dtype=np.int64)
         landmark_targets = np.asarray(landmark_targets, dtype=np.float64).reshape(-1, 3)
@@ -169,11 +219,11 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
     X_guess = None
     count = 0
     result = NicpResult(vertices=cur, steps=0)
-    for stage in stages:
+    pattern = None
+    for k_stage, stage in enumerate(stages):
         G2 = tuple(float(g) ** 2 for g in stage.stiffness_diag)
-        if G2 not in stiffness_cache:
-            stiffness_cache[G2] = sp.kron(L, sp.diags(G2)).tocsr()
-        S = stiffness_cache[G2]
+        if k_stage and reuse_factorization and hasattr(solver, "mark_stale"):
+            solver.mark_stale()  # a new stiffness: the last factor would cost more CG iterations than a new one
         step = 0
         while True:
             if np.linalg.norm(X - X_prev) <= stage.epsilon:
@@ -201,7 +251,9 @@ def nicp(source_vertices: np.ndarray, source_faces: np.ndarray, target, stages: 
                 c += wl2
                 rhs_points = rhs_points + lmk * wl2[:, None]
             h = _homogeneous(cur if incremental else V0)
-            K = (stage.stiffness ** 2) * S + _data_block(h, c)
+            if pattern is None:
+                pattern = _FixedPattern(L)
+            K = pattern.matrix(stage.stiffness ** 2, G2, h, c)
             rhs = (h[:, :, None] * rhs_points[:, None, :]).reshape(4 * n, 3)
             if X_guess is None:
                 X_guess = identity.copy()

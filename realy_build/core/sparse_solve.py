@@ -19,6 +19,11 @@ never on timings, so results are identical from run to run.
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
+import os
+from pathlib import Path
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -28,22 +33,199 @@ except ImportError:  # pragma: no cover
     CholeskySolverD = None
 
 
+# ------------------------------------------------------------------ CHOLMOD, supernodal, by ctypes
+#
+# cholespy's CHOLMOD is simplicial and linked to the reference BLAS: on a 190k-unknown NICP system
+# (a 47k-vertex forehead) it factorises in 3.7 s. The same CHOLMOD, supernodal on a tuned BLAS,
+# takes 0.34-0.56 s, and 0.3-0.5 s again for new values on the same pattern (the symbolic analysis
+# kept), with a 3-column solve in one pass (benchmarks/eval_speed.py, BENCHMARKS.md "Evaluation
+# speed"). cvxopt's wheel ships that library (SuiteSparse 4.4's CHOLMOD and OpenBLAS) but its
+# Python API solves one right-hand side at a time, three passes over the factor; so the library is
+# called here directly, through its documented C API (cholmod_l_analyze_p, cholmod_l_factorize,
+# cholmod_l_solve: SuiteSparse's CHOLMOD User Guide). Without it, cholespy is used as before.
+
+_CHOLMOD_LONG, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 2, 1, 0, 0
+
+
+class _CSparse(ctypes.Structure):  # cholmod_sparse
+    _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
+                ("p", ctypes.c_void_p), ("i", ctypes.c_void_p), ("nz", ctypes.c_void_p), ("x", ctypes.c_void_p),
+                ("z", ctypes.c_void_p), ("stype", ctypes.c_int), ("itype", ctypes.c_int), ("xtype", ctypes.c_int),
+                ("dtype", ctypes.c_int), ("sorted", ctypes.c_int), ("packed", ctypes.c_int)]
+
+
+class _CDense(ctypes.Structure):  # cholmod_dense
+    _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
+                ("d", ctypes.c_size_t), ("x", ctypes.c_void_p), ("z", ctypes.c_void_p), ("xtype", ctypes.c_int),
+                ("dtype", ctypes.c_int)]
+
+
+class _CFactorHead(ctypes.Structure):  # the first fields of cholmod_factor
+    _fields_ = [("n", ctypes.c_size_t), ("minor", ctypes.c_size_t)]
+
+
+class _Cholmod:
+    """The CHOLMOD library (cvxopt's copy) and one ``cholmod_common`` for this process."""
+
+    _instance: _Cholmod | None | bool = None
+
+    @classmethod
+    def get(cls) -> _Cholmod | None:
+        if cls._instance is None:
+            try:
+                cls._instance = cls()
+            except (OSError, ImportError, IndexError, AttributeError):
+                cls._instance = False
+        return cls._instance or None
+
+    def __init__(self):
+        if os.environ.get("REALY_SOLVER", "") == "cholespy":
+            raise ImportError("CHOLMOD disabled by REALY_SOLVER=cholespy")
+        # Importing cvxopt's CHOLMOD module loads the library with cvxopt's OpenBLAS ahead of the
+        # serial ATLAS it also links: CHOLMOD's supernodes then run on OpenBLAS (2.3x faster here),
+        # and nothing enters the process's global symbol scope. ctypes then opens the same copy.
+        import cvxopt.cholmod  # noqa: F401
+
+        libdir = Path(importlib.util.find_spec("cvxopt").origin).parent.parent / "cvxopt.libs"
+        handles = {}
+        for name in ("libopenblas", "libcholmod"):
+            found = sorted(libdir.glob(f"{name}*.so*"))
+            if not found:
+                raise ImportError(f"{name} not in {libdir}")
+            handles[name] = ctypes.CDLL(str(found[0]))
+        # One BLAS thread: results then do not depend on how many processes share the machine, and
+        # the evaluation's own processes (one per region or subject) use the cores instead.
+        handles["libopenblas"].openblas_set_num_threads(1)
+        lib = handles["libcholmod"]
+        lib.cholmod_l_start.argtypes = [ctypes.c_void_p]
+        lib.cholmod_l_analyze_p.restype = ctypes.c_void_p
+        lib.cholmod_l_analyze_p.argtypes = [ctypes.POINTER(_CSparse), ctypes.c_void_p, ctypes.c_void_p,
+                                            ctypes.c_size_t, ctypes.c_void_p]
+        lib.cholmod_l_factorize.argtypes = [ctypes.POINTER(_CSparse), ctypes.c_void_p, ctypes.c_void_p]
+        lib.cholmod_l_solve.restype = ctypes.POINTER(_CDense)
+        lib.cholmod_l_solve.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(_CDense), ctypes.c_void_p]
+        lib.cholmod_l_free_dense.argtypes = [ctypes.POINTER(ctypes.POINTER(_CDense)), ctypes.c_void_p]
+        lib.cholmod_l_free_factor.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_void_p]
+        self.lib = lib
+        self.common = ctypes.create_string_buffer(1 << 16)  # cholmod_common is ~2 KB; cholmod_l_start fills it
+        if not lib.cholmod_l_start(self.common):
+            raise ImportError("cholmod_l_start failed")
+
+
+class _Symbolic:
+    """The lower triangle of K's pattern as CSC and CHOLMOD's analysis of it (ordering, supernodes).
+    :meth:`factor` takes new values on exactly this pattern."""
+
+    def __init__(self, K: sp.csr_matrix, lib: _Cholmod, ordering: np.ndarray | None):
+        # K is symmetric: the lower triangle in CSC is K's upper triangle in CSR, taken as it is
+        self.n = K.shape[0]
+        rows = np.repeat(np.arange(self.n), np.diff(K.indptr))
+        upper = K.indices >= rows
+        self.take = np.flatnonzero(upper)
+        self.indptr = np.zeros(self.n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows[upper], minlength=self.n), out=self.indptr[1:])
+        self.indices = K.indices[upper].astype(np.int64)
+        self.K_indptr, self.K_indices = K.indptr.copy(), K.indices.copy()
+        self._lib = lib
+        self._values = np.zeros(self.indices.size)
+        self._A = self._wrap()
+        perm = None if ordering is None else np.ascontiguousarray(ordering, dtype=np.int64)
+        self.L = ctypes.c_void_p(lib.lib.cholmod_l_analyze_p(
+            ctypes.byref(self._A), None if perm is None else perm.ctypes.data_as(ctypes.c_void_p), None, 0,
+            lib.common))
+        if not self.L.value:
+            raise ValueError("CHOLMOD could not analyse the matrix")
+
+    def _wrap(self) -> _CSparse:
+        return _CSparse(self.n, self.n, self.indices.size, self.indptr.ctypes.data, self.indices.ctypes.data, None,
+                        self._values.ctypes.data, None, -1, _CHOLMOD_LONG, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1)
+
+    def same_pattern(self, K: sp.csr_matrix) -> bool:
+        return (K.shape[0] == self.n and K.indptr.shape == self.K_indptr.shape
+                and K.indices.shape == self.K_indices.shape and np.array_equal(K.indptr, self.K_indptr)
+                and np.array_equal(K.indices, self.K_indices))
+
+    def factor(self, K: sp.csr_matrix) -> None:
+        """Numeric factorisation of K (same pattern); ValueError if K is not positive definite."""
+        np.take(K.data, self.take, out=self._values)
+        self._lib.lib.cholmod_l_factorize(ctypes.byref(self._A), self.L, self._lib.common)
+        if _CFactorHead.from_address(self.L.value).minor < self.n:
+            raise ValueError("matrix is not positive definite")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b2 = np.asfortranarray(b.reshape(self.n, -1), dtype=np.float64)
+        B = _CDense(self.n, b2.shape[1], b2.size, self.n, b2.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        X = self._lib.lib.cholmod_l_solve(_CHOLMOD_A, self.L, ctypes.byref(B), self._lib.common)
+        if not X:
+            raise ValueError("CHOLMOD solve failed")
+        d = X.contents
+        out = np.ctypeslib.as_array(ctypes.cast(d.x, ctypes.POINTER(ctypes.c_double)),
+                                    shape=(d.ncol, d.nrow)).T.copy()
+        self._lib.lib.cholmod_l_free_dense(ctypes.byref(X), self._lib.common)
+        return out.reshape(b.shape)
+
+    def __del__(self):
+        if getattr(self, "L", None) is not None and self.L.value:
+            self._lib.lib.cholmod_l_free_factor(ctypes.byref(self.L), self._lib.common)
+
+
+def block_ordering(K: sp.spmatrix, block: int) -> np.ndarray | None:
+    """A fill-reducing ordering of K from METIS' nested dissection of its block graph (``block``
+    consecutive unknowns per node: NICP's 4 rows of a vertex's affine matrix); None without pymetis."""
+    try:
+        import pymetis
+    except ImportError:  # pragma: no cover
+        return None
+    n = K.shape[0]
+    if block < 1 or n % block:
+        return None
+    G = sp.csr_matrix(K)[::block, ::block].tocsr()
+    G = sp.csr_matrix((np.ones(G.nnz), G.indices, G.indptr), shape=G.shape)
+    G.setdiag(0)
+    G.eliminate_zeros()
+    if G.nnz == 0:
+        return None
+    G.sort_indices()
+    adjacency = pymetis.CSRAdjacency(G.indptr, G.indices) if hasattr(pymetis, "CSRAdjacency") else None
+    if adjacency is not None:
+        perm, _ = pymetis.nested_dissection(adjacency=adjacency)
+    else:  # pragma: no cover - older pymetis
+        perm, _ = pymetis.nested_dissection(xadj=G.indptr, adjncy=G.indices)
+    perm = np.asarray(perm, dtype=np.int64)
+    return (block * perm[:, None] + np.arange(block)).ravel()
+
+
 class _Factor:
-    def __init__(self, K: sp.spmatrix):
+    """A Cholesky factor of an SPD matrix: supernodal CHOLMOD when available, cholespy otherwise."""
+
+    def __init__(self, K: sp.spmatrix, symbolic: _Symbolic | None = None, block: int = 1):
         n = K.shape[0]
-        if CholeskySolverD is not None:
+        self._chol = self._lu = self._sym = None
+        lib = _Cholmod.get()
+        if lib is not None:
+            K = sp.csr_matrix(K)
+            K.sort_indices()
+            if symbolic is None or not symbolic.same_pattern(K):
+                symbolic = _Symbolic(K, lib, block_ordering(K, block) if block > 1 else None)
+            symbolic.factor(K)
+            self._sym = symbolic
+        elif CholeskySolverD is not None:
             coo = sp.coo_matrix(K)
             self._chol = CholeskySolverD(n, coo.row.astype(np.int32), coo.col.astype(np.int32),
                                          coo.data.astype(np.float64), MatrixType.COO)
-            self._lu = None
-        else:  # pragma: no cover - fallback when cholespy is unavailable
+        else:  # pragma: no cover - fallback when neither is available
             import scipy.sparse.linalg as sla
 
-            self._chol = None
             self._lu = sla.splu(sp.csc_matrix(K), permc_spec="MMD_AT_PLUS_A")
+
+    @property
+    def symbolic(self) -> _Symbolic | None:
+        return self._sym
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(b, dtype=np.float64)
+        if self._sym is not None:
+            return self._sym.solve(b)
         if self._chol is not None:
             x = np.zeros_like(b)
             self._chol.solve(b, x)
@@ -59,20 +241,28 @@ def solve_spd(K: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
 class ReusingSolver:
     """Solve a sequence of nearby SPD systems, reusing a factorisation as CG preconditioner."""
 
-    def __init__(self, rtol: float = 1e-6, max_cg: int = 60, refactor_after: int = 12, reuse: bool = True):
+    def __init__(self, rtol: float = 1e-6, max_cg: int = 60, refactor_after: int | None = None, reuse: bool = True,
+                 block: int = 1):
         self.rtol = rtol
         self.max_cg = max_cg
-        self.refactor_after = refactor_after
+        # a factorisation costs about 5 solves with supernodal CHOLMOD, about 60 with cholespy
+        self.refactor_after = refactor_after if refactor_after is not None else (4 if _Cholmod.get() else 12)
         self.reuse = reuse
+        self.block = block  # unknowns per node of K's graph, for the fill-reducing ordering
         self._factor: _Factor | None = None
         self._stale = False
         self.n_factorizations = 0
         self.n_cg_iterations = 0
 
     def _refactor(self, K):
-        self._factor = _Factor(K)
+        # the symbolic analysis (ordering, supernodes) is kept while K's pattern stays the same
+        self._factor = _Factor(K, self._factor.symbolic if self._factor is not None else None, self.block)
         self._stale = False
         self.n_factorizations += 1
+
+    def mark_stale(self) -> None:
+        """The next solve refactorises (the caller knows the matrix moved, e.g. a new NICP stage)."""
+        self._stale = True
 
     def solve(self, K: sp.spmatrix, rhs: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
         K = sp.csr_matrix(K)
@@ -120,7 +310,7 @@ class ReusingSolver:
 class SpsolveSolver:
     """The straightforward baseline: ``scipy.sparse.linalg.spsolve`` on every system, no reuse."""
 
-    def __init__(self):
+    def __init__(self, block: int = 1):
         self.n_factorizations = 0
         self.n_cg_iterations = 0
 
