@@ -259,6 +259,26 @@ def test_supernodal_cholmod_factor_reuses_its_analysis_and_refuses_an_indefinite
         _Factor(indefinite, None, 4)
 
 
+def test_nicp_normal_matrix_on_its_fixed_pattern_equals_scipys_sum():
+    """The NICP matrix assembled in place on one pattern has exactly the values of
+    ``stiffness**2 * kron(L, diag(G2)) + D^T diag(c) D``, isolated vertices and rejected rows included."""
+    from realy_build.core.nicp import _data_block, _FixedPattern
+
+    m = grid_mesh(9)
+    n = m.n_vertices + 1  # one vertex in no triangle
+    M = incidence_matrix(m.faces, n)
+    L = (M.T @ M).tocsr()
+    rng = np.random.default_rng(5)
+    h = np.hstack([rng.normal(size=(n, 3)), np.ones((n, 1))])
+    c = (rng.random(n) > 0.3) * rng.uniform(0.5, 2.0, n)
+    pattern = _FixedPattern(L)
+    for G2 in [(4.0, 4.0, 9.0, 4.0), (1.0, 1.0, 1.0, 1.0)]:
+        K = pattern.matrix(37.0, G2, h, c)
+        ref = 37.0 * sp.kron(L, sp.diags(G2)).tocsr() + _data_block(h, c)
+        assert abs(K - ref).max() == 0.0
+        assert K.has_sorted_indices and (K.indptr == pattern.indptr).all()
+
+
 # ---------------------------------------------------------------------------------------- NICP
 
 

@@ -101,9 +101,13 @@ class _FixedPattern:
     Kronecker product is formed per step. Values as scipy's ``stiffness**2 * S + _data_block(h, c)``."""
 
     def __init__(self, L: sp.csr_matrix):
-        L = L.tocsr()
-        L.sort_indices()
+        L = L.tocoo()
         n = L.shape[0]
+        # every row with its diagonal stored (an isolated vertex has none in M^T M); COO -> CSR keeps it
+        idx = np.arange(n)
+        L = sp.csr_matrix((np.r_[L.data, np.zeros(n)], (np.r_[L.row, idx], np.r_[L.col, idx])), shape=(n, n))
+        L.sum_duplicates()
+        L.sort_indices()
         self.n = n
         lrow = np.repeat(np.arange(n), np.diff(L.indptr))
         lcol = L.indices
