@@ -121,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "instead of the topology's barycentric keypoints")
     p.add_argument("--workers", type=guard.number_type(integer=True, minimum=1, maximum=MAX_WORKERS), default=1,
                    help=f"subjects evaluated in parallel, 1 to {MAX_WORKERS} (default: %(default)s)")
+    p.add_argument("--region_workers", type=guard.number_type(integer=True, minimum=1, maximum=4), default=None,
+                   help="processes for the four regions of one subject, 1 to 4 (default: the cores left per "
+                        "--workers, at most 4: on 2 cores, 2 with --workers 1 and 1 with --workers 2); the "
+                        "numbers do not depend on it")
     p.add_argument("--save_meshes", action="store_true",
                    help="also write the aligned predictions and deformed scan regions (region_align_save/)")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG plots")
@@ -256,6 +260,32 @@ def _init_worker(state: dict, pooled: bool = False, parent_pid: int | None = Non
     _STATE.update(state)
 
 
+def default_region_workers(workers: int, cores: int | None = None) -> int:
+    """Region processes per subject when --region_workers is not given: the cores left per subject worker."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(4, cores // max(1, workers)))
+
+
+def _region_pool():
+    """This process's pool for the regions of a subject (made at the first subject), or None."""
+    n = int(_STATE.get("region_workers") or 1)
+    if n <= 1:
+        return None
+    if _STATE.get("region_pool") is None:
+        from .pipeline import RegionPool
+
+        with signals_held():
+            _STATE["region_pool"] = RegionPool(n)
+    return _STATE["region_pool"]
+
+
+def _close_region_pool(kill: bool = False) -> None:
+    pool = _STATE.pop("region_pool", None)
+    if pool is not None:
+        pool.close(kill=kill)
+
+
 def _read_prediction(path: Path, stem: str, topology: Topology) -> Mesh:
     guard.check_input_file(path, "prediction", stem)
     mesh = read_obj(path, stem, allow_degenerate=False)
@@ -312,7 +342,13 @@ def _evaluate(stem: str, path: Path, sid: int | None, t0: float) -> SubjectRecor
         kp = _prediction_keypoints(Path(args["prediction_keypoints"]), stem)
     gt = load_ground_truth(sid, args["REALY_HIFI3D_keypoints"], args["REALY_scan_region"], _STATE["scales"],
                            protocol, subject=stem, scale_path=args["scale_path"])
-    res = evaluate_subject(pred.vertices, topology, gt, protocol, pred_keypoints=kp, subject=stem)
+    try:
+        res = evaluate_subject(pred.vertices, topology, gt, protocol, pred_keypoints=kp, subject=stem,
+                               pool=_region_pool())
+    except BrokenProcessPool:
+        _close_region_pool(kill=True)  # the next subject gets new processes
+        raise InputError("a region process stopped (killed, out of memory or crashed); run with "
+                         "--region_workers 1 to see why", path, stem) from None
     out = Path(_STATE["out"])
     if not args["no_error_maps"]:
         for region in REGIONS:
@@ -350,10 +386,15 @@ def evaluate_all(preds: list[tuple[str, Path]], state: dict, workers: int, progr
     if workers <= 1:
         _init_worker(state)
         records = []
-        for stem, path in preds:
-            records.append(evaluate_one(stem, str(path)))
-            check_stop()
-            progress(records[-1])
+        try:
+            for stem, path in preds:
+                records.append(evaluate_one(stem, str(path)))
+                check_stop()
+                progress(records[-1])
+        except BaseException:
+            _close_region_pool(kill=True)
+            raise
+        _close_region_pool()
         return records
     pool, futures, records = None, [], []
     try:
@@ -397,7 +438,8 @@ def run(args: argparse.Namespace) -> int:
                              "regions": printable(args.REALY_scan_region), "scale": printable(args.scale_path)}}
     try:
         with staged_outputs(save, "realy-eval") as stage:  # moved into --save only when all is written
-            state = {"args": args_dict, "topology": plan["topology"], "scales": plan["scales"], "out": str(stage)}
+            state = {"args": args_dict, "topology": plan["topology"], "scales": plan["scales"], "out": str(stage),
+                     "region_workers": args.region_workers or default_region_workers(args.workers)}
             records = evaluate_all(preds, state, args.workers, progress)
             bar.close()
             try:

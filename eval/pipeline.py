@@ -327,10 +327,164 @@ def _p2h(pred_vertices: np.ndarray, region: Mesh, region_query: SurfaceQuery, re
     return float(cp.distances[inside].mean()) if inside.any() else float("nan")
 
 
+@dataclass
+class _RegionTask:
+    """What one region's rICP and bICP need (sent to a region process as it is)."""
+
+    name: str
+    region: Mesh
+    Vg: np.ndarray  # the gICP-aligned prediction
+    faces: np.ndarray
+    bicp_faces: np.ndarray
+    kp_g: np.ndarray
+    kp_gt: np.ndarray
+    mm_per_unit: float
+    protocol: Protocol
+    backend: Backend
+
+
+def _evaluate_region(task: _RegionTask, query_all: SurfaceQuery | None = None) -> RegionResult:
+    """rICP and bICP of one region (Algorithms 1 and 2); ``query_all`` is the aligned prediction's
+    tree when the caller has one."""
+    protocol, backend, region, Vg = task.protocol, task.backend, task.region, task.Vg
+    name, kp_g, kp_gt, mm = task.name, task.kp_g, task.kp_gt, task.mm_per_unit
+    n_kp = kp_gt.shape[0]
+    if query_all is None:
+        query_all = backend.surface_query(Vg, task.faces)
+    rq = SurfaceQuery(region.vertices, region.faces)  # our addition (p2h errors): always libigl
+    rb = boundary_vertices(region.faces, region.vertices.shape[0])
+    margin = P2H_MARGIN_MM / mm
+    g_p2h = _p2h(Vg, region, rq, rb, margin)
+
+    # 2. rICP (its first query is the gICP scan -> prediction distance)
+    ridx = available_keypoints(RICP_KEYPOINTS[name], n_kp)
+    rate = region.vertices.shape[0] / max(len(ridx), 1) / RICP_KEYPOINT_DIVISOR[name]
+    fit = ricp(query_all, region.vertices, kp_g[ridx], kp_gt[ridx], float(int(rate)), protocol)
+    g_h2p = float(fit.initial_distances.mean())
+    Vr = fit.transform.apply(Vg)
+    if protocol.emulate_float32:
+        Vr = _as_float32(Vr)
+    kp_r = fit.transform.apply(kp_g)
+    pred_query = backend.surface_query(Vr, task.bicp_faces)
+    first = pred_query.closest(region.vertices)  # bICP's initial correspondences and the rICP h2p error
+    r_h2p, r_p2h = float(first.distances.mean()), _p2h(Vr, region, rq, rb, margin)
+
+    # 3. bICP
+    stages, with_landmarks = protocol.stages_for(name)
+    initial = first.points
+    target = PointTarget(initial) if protocol.bicp_target == "points" else SurfaceTarget(Vr, task.bicp_faces)
+    lmk_idx = lmk_tgt = None
+    if with_landmarks:
+        bidx = available_keypoints(protocol.bicp_keypoints[name], n_kp)
+        lmk_idx, lmk_dist = (nearest_vertex(region.vertices, kp_gt[bidx]) if bidx
+                             else (np.zeros(0, int), np.zeros(0)))
+        lmk_tgt = kp_r[bidx]
+        if protocol.bicp_landmark_max_mm is not None:  # a keypoint off the region would drag its border
+            near = lmk_dist * mm <= protocol.bicp_landmark_max_mm
+            lmk_idx, lmk_tgt = lmk_idx[near], lmk_tgt[near]
+        if lmk_idx.size == 0:  # no usable landmark: the schedule without landmarks
+            stages, with_landmarks, lmk_idx, lmk_tgt = list(protocol.stages_without_landmarks), False, None, None
+    deformed = nicp(region.vertices, region.faces, target, stages, landmark_indices=lmk_idx,
+                    landmark_targets=lmk_tgt, reject_factor=protocol.reject_factor,
+                    reject_min_distance=protocol.reject_min_distance, solver=backend.solver(block=4))
+    corr = pred_query.closest(deformed.vertices)
+    vertex_err = np.linalg.norm(corr.points - region.vertices, axis=1) * mm
+    return RegionResult(
+        error_mm=float(vertex_err.mean()), vertex_error_mm=vertex_err, ricp_iterations=fit.iterations,
+        nicp_steps=deformed.steps, gicp_h2p_mm=g_h2p * mm, gicp_p2h_mm=g_p2h * mm,
+        ricp_h2p_mm=r_h2p * mm, ricp_p2h_mm=r_p2h * mm, ricp_transform=fit.transform,
+        deformed_region=deformed.vertices, correspondences=corr.points)
+
+
+def _single_threaded():
+    """One BLAS thread and single-threaded nearest-point queries while several processes share the cores."""
+    from threadpoolctl import threadpool_limits
+
+    from realy_build.core import geometry
+
+    limit = threadpool_limits(limits=1)
+    geometry.set_query_threads(1)
+    return limit
+
+
+def _init_region_process(parent_pid: int) -> None:
+    from realy_build.core.console import die_with_parent
+
+    global _REGION_LIMIT
+    die_with_parent(parent_pid)  # a region process ends with the process it works for, even after SIGKILL
+    _REGION_LIMIT = _single_threaded()
+
+
+_REGION_LIMIT = None
+
+
+class RegionPool:
+    """Evaluates the regions of a subject in parallel (they are independent once gICP is done):
+    the calling process takes the largest region, ``processes - 1`` forked processes the others.
+    Close it (or use ``with``) to end them."""
+
+    def __init__(self, processes: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.processes = max(2, int(processes))
+        self._pool = ProcessPoolExecutor(max_workers=self.processes - 1,
+                                         mp_context=multiprocessing.get_context("fork"),
+                                         initializer=_init_region_process, initargs=(os.getpid(),))
+
+    def evaluate(self, tasks: list[_RegionTask], query_all: SurfaceQuery | None = None) -> dict[str, RegionResult]:
+        from realy_build.core import geometry
+
+        order = sorted(tasks, key=lambda t: -t.region.vertices.shape[0])  # largest first
+        futures = {t.name: self._pool.submit(_evaluate_region, t) for t in order[1:]}
+        results = {}
+        try:
+            limit = _single_threaded()
+            try:
+                results[order[0].name] = _evaluate_region(order[0], query_all)
+                for t in reversed(order[1:]):  # a region no process has started yet: do it here
+                    if futures[t.name].cancel():
+                        results[t.name] = _evaluate_region(t, query_all)
+            finally:
+                limit.restore_original_limits()
+                geometry.set_query_threads(-1)
+            for name, fut in futures.items():
+                if name not in results:
+                    results[name] = fut.result()
+        except BaseException:
+            for f in futures.values():
+                f.cancel()
+            raise
+        return {t.name: results[t.name] for t in tasks}
+
+    def close(self, kill: bool = False) -> None:
+        if kill:
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.kill()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> RegionPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close(kill=exc[0] is not None)
+
+
 def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTruth, protocol: Protocol,
                      pred_keypoints: np.ndarray | None = None, subject: str | None = None,
-                     regions: tuple[str, ...] = REGIONS, backend: Backend = FAST) -> SubjectResult:
-    """Run gICP, rICP and bICP for one prediction against one subject's ground truth."""
+                     regions: tuple[str, ...] = REGIONS, backend: Backend = FAST,
+                     pool: RegionPool | None = None) -> SubjectResult:
+    """Run gICP, rICP and bICP for one prediction against one subject's ground truth; with a
+    :class:`RegionPool`, the regions run in its processes. The numbers are the same bit for bit
+    either way: every region runs with one BLAS thread (which is also faster here)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend, pool)
+
+
+def _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend,
+                      pool) -> SubjectResult:
     t0 = time.perf_counter()
     faces = topology.mesh.faces
     V = _as_float32(pred_vertices) if protocol.emulate_float32 else np.asarray(pred_vertices, dtype=np.float64)
@@ -350,54 +504,15 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
     if protocol.emulate_float32:
         Vg = _as_float32(Vg)
     kp_g = G.apply(kp_pred)
-    query_all = backend.surface_query(Vg, faces)
     bicp_faces = faces if topology.mask_faces is None else faces[topology.mask_faces]
     result = SubjectResult(subject=subject or str(gt.subject_id), subject_id=gt.subject_id, gicp_transform=G)
-
-    for name in regions:
-        region = gt.regions[name]
-        rq = SurfaceQuery(region.vertices, region.faces)  # our addition (p2h errors): always libigl
-        rb = boundary_vertices(region.faces, region.vertices.shape[0])
-        margin = P2H_MARGIN_MM / gt.mm_per_unit
-        g_p2h = _p2h(Vg, region, rq, rb, margin)
-
-        # 2. rICP (its first query is the gICP scan -> prediction distance)
-        ridx = available_keypoints(RICP_KEYPOINTS[name], n_kp)
-        rate = region.vertices.shape[0] / max(len(ridx), 1) / RICP_KEYPOINT_DIVISOR[name]
-        fit = ricp(query_all, region.vertices, kp_g[ridx], kp_gt[ridx], float(int(rate)), protocol)
-        g_h2p = float(fit.initial_distances.mean())
-        Vr = fit.transform.apply(Vg)
-        if protocol.emulate_float32:
-            Vr = _as_float32(Vr)
-        kp_r = fit.transform.apply(kp_g)
-        pred_query = backend.surface_query(Vr, bicp_faces)
-        first = pred_query.closest(region.vertices)  # bICP's initial correspondences and the rICP h2p error
-        r_h2p, r_p2h = float(first.distances.mean()), _p2h(Vr, region, rq, rb, margin)
-
-        # 3. bICP
-        stages, with_landmarks = protocol.stages_for(name)
-        initial = first.points
-        target = PointTarget(initial) if protocol.bicp_target == "points" else SurfaceTarget(Vr, bicp_faces)
-        lmk_idx = lmk_tgt = None
-        if with_landmarks:
-            bidx = available_keypoints(protocol.bicp_keypoints[name], n_kp)
-            lmk_idx, lmk_dist = (nearest_vertex(region.vertices, kp_gt[bidx]) if bidx
-                                 else (np.zeros(0, int), np.zeros(0)))
-            lmk_tgt = kp_r[bidx]
-            if protocol.bicp_landmark_max_mm is not None:  # a keypoint off the region would drag its border
-                near = lmk_dist * gt.mm_per_unit <= protocol.bicp_landmark_max_mm
-                lmk_idx, lmk_tgt = lmk_idx[near], lmk_tgt[near]
-            if lmk_idx.size == 0:  # no usable landmark: the schedule without landmarks
-                stages, with_landmarks, lmk_idx, lmk_tgt = list(protocol.stages_without_landmarks), False, None, None
-        deformed = nicp(region.vertices, region.faces, target, stages, landmark_indices=lmk_idx,
-                        landmark_targets=lmk_tgt, reject_factor=protocol.reject_factor,
-                        reject_min_distance=protocol.reject_min_distance, solver=backend.solver(block=4))
-        corr = pred_query.closest(deformed.vertices)
-        vertex_err = np.linalg.norm(corr.points - region.vertices, axis=1) * gt.mm_per_unit
-        result.regions[name] = RegionResult(
-            error_mm=float(vertex_err.mean()), vertex_error_mm=vertex_err, ricp_iterations=fit.iterations,
-            nicp_steps=deformed.steps, gicp_h2p_mm=g_h2p * gt.mm_per_unit, gicp_p2h_mm=g_p2h * gt.mm_per_unit,
-            ricp_h2p_mm=r_h2p * gt.mm_per_unit, ricp_p2h_mm=r_p2h * gt.mm_per_unit, ricp_transform=fit.transform,
-            deformed_region=deformed.vertices, correspondences=corr.points)
+    tasks = [_RegionTask(name, gt.regions[name], Vg, faces, bicp_faces, kp_g, kp_gt, gt.mm_per_unit, protocol, backend)
+             for name in regions]
+    query_all = backend.surface_query(Vg, faces)
+    if pool is not None and len(tasks) > 1:
+        result.regions.update(pool.evaluate(tasks, query_all))
+    else:
+        for task in tasks:
+            result.regions[task.name] = _evaluate_region(task, query_all)
     result.seconds = time.perf_counter() - t0
     return result

@@ -75,6 +75,17 @@ class SurfaceQuery:
         return fid, t, o + t[:, None] * d
 
 
+#: threads of the nearest-point queries (cKDTree ``workers``): -1 = all cores
+_QUERY_THREADS = -1
+
+
+def set_query_threads(n: int) -> None:
+    """Threads for nearest-point queries in this process (-1: all cores); a process that is one of
+    several sharing the cores sets 1."""
+    global _QUERY_THREADS
+    _QUERY_THREADS = int(n)
+
+
 class PointQuery:
     """Nearest points of a fixed point set (a KD-tree)."""
 
@@ -84,7 +95,7 @@ class PointQuery:
 
     def nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest point and the distance to it, for each query."""
-        d, i = self._tree.query(np.asarray(queries, dtype=np.float64), k=1, workers=-1)
+        d, i = self._tree.query(np.asarray(queries, dtype=np.float64), k=1, workers=_QUERY_THREADS)
         return np.asarray(i, dtype=np.int64), np.asarray(d)
 
 
