@@ -341,7 +341,7 @@ def _evaluate(stem: str, path: Path, sid: int | None, t0: float) -> SubjectRecor
     if args["prediction_keypoints"]:
         kp = _prediction_keypoints(Path(args["prediction_keypoints"]), stem)
     gt = load_ground_truth(sid, args["REALY_HIFI3D_keypoints"], args["REALY_scan_region"], _STATE["scales"],
-                           protocol, subject=stem, scale_path=args["scale_path"])
+                           protocol, subject=stem, scale_path=args["scale_path"], lazy=True)
     try:
         res = evaluate_subject(pred.vertices, topology, gt, protocol, pred_keypoints=kp, subject=stem,
                                pool=_region_pool())

@@ -118,8 +118,36 @@ def load_topology(name_or_path: str, template_dir: str | Path = "./data",
 class GroundTruth:
     subject_id: int
     keypoints: np.ndarray  # (85, 3) scan units; (68, 3) for a benchmark built on a 68-keypoint template
-    regions: dict[str, Mesh]
+    regions: dict[str, Mesh]  # or a RegionFiles: each region read when it is first used
     mm_per_unit: float  # mm per scan unit
+
+
+class RegionFiles(dict):
+    """A subject's scan regions, each read (and prepared for the protocol) when first used, so that
+    the processes evaluating them read them in parallel. Every file was checked to exist first."""
+
+    def __init__(self, paths: dict[str, Path], protocol: Protocol, subject: str):
+        super().__init__()
+        self.paths, self.protocol, self.subject = paths, protocol, subject
+
+    def __missing__(self, name: str) -> Mesh:
+        mesh = read_region(self.paths[name], self.protocol, self.subject)
+        self[name] = mesh
+        return mesh
+
+    def size_hint(self, name: str) -> int:
+        """The region's vertex count when read, its file size in bytes otherwise (a proxy for its cost)."""
+        if name in self.keys():
+            return 40 * self[name].vertices.shape[0]
+        return os.stat(self.paths[name]).st_size
+
+    def __reduce__(self):  # sent without the regions read so far
+        return (RegionFiles, (self.paths, self.protocol, self.subject))
+
+
+def read_region(path: Path, protocol: Protocol, subject: str) -> Mesh:
+    with working_on(subject, path):
+        return _prepare_region(read_obj(path, subject, allow_degenerate=False), protocol, path, subject)
 
 
 def _as_float32(v: np.ndarray) -> np.ndarray:
@@ -167,9 +195,10 @@ def subject_scale(mm_per_unit, subject_id: int, subject: str | None = None,
 
 def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: str | Path,
                       mm_per_unit, protocol: Protocol, subject: str | None = None,
-                      scale_path: str | Path | None = None) -> GroundTruth:
+                      scale_path: str | Path | None = None, lazy: bool = False) -> GroundTruth:
     """Subject ``subject_id``'s keypoints, scan regions and metrical scale (``mm_per_unit``: see
-    :func:`subject_scale`). Every problem is an :class:`InputError` naming the subject and the file."""
+    :func:`subject_scale`). Every problem is an :class:`InputError` naming the subject and the file.
+    ``lazy``: the region files are checked now and read when used (:class:`RegionFiles`)."""
     subject = subject or str(subject_id)
     scale = subject_scale(mm_per_unit, subject_id, subject, scale_path)
     kp_path = Path(keypoints_root) / f"{subject_id}.obj"
@@ -181,13 +210,14 @@ def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: 
                          "68-keypoint benchmark)", kp_path, subject)
     if protocol.emulate_float32:
         gt = _as_float32(gt)
-    regions = {}
+    paths = {}
     for name in REGIONS:
-        p = Path(region_root) / str(subject_id) / f"{name}.obj"
-        guard.check_input_file(p, f"scan region {name}", subject)
-        with working_on(subject, p):
-            mesh = read_obj(p, subject, allow_degenerate=False)
-            regions[name] = _prepare_region(mesh, protocol, p, subject)
+        paths[name] = Path(region_root) / str(subject_id) / f"{name}.obj"
+        guard.check_input_file(paths[name], f"scan region {name}", subject)
+    regions = RegionFiles(paths, protocol, subject)
+    if not lazy:
+        for name in REGIONS:
+            regions[name]  # noqa: B018 - read now
     return GroundTruth(subject_id, gt, regions, scale)
 
 
@@ -288,6 +318,7 @@ class RegionResult:
     ricp_transform: Similarity
     deformed_region: np.ndarray
     correspondences: np.ndarray  # points on the aligned prediction matched to each region vertex
+    scan_region: Mesh | None = None  # the scan region as evaluated (read where the region ran)
 
 
 @dataclass
@@ -332,7 +363,7 @@ class _RegionTask:
     """What one region's rICP and bICP need (sent to a region process as it is)."""
 
     name: str
-    region: Mesh
+    regions: dict  # the subject's regions (a RegionFiles reads this one where the task runs)
     Vg: np.ndarray  # the gICP-aligned prediction
     faces: np.ndarray
     bicp_faces: np.ndarray
@@ -346,7 +377,8 @@ class _RegionTask:
 def _evaluate_region(task: _RegionTask, query_all: SurfaceQuery | None = None) -> RegionResult:
     """rICP and bICP of one region (Algorithms 1 and 2); ``query_all`` is the aligned prediction's
     tree when the caller has one."""
-    protocol, backend, region, Vg = task.protocol, task.backend, task.region, task.Vg
+    protocol, backend, Vg = task.protocol, task.backend, task.Vg
+    region = task.regions[task.name]
     name, kp_g, kp_gt, mm = task.name, task.kp_g, task.kp_gt, task.mm_per_unit
     n_kp = kp_gt.shape[0]
     if query_all is None:
@@ -393,7 +425,7 @@ def _evaluate_region(task: _RegionTask, query_all: SurfaceQuery | None = None) -
         error_mm=float(vertex_err.mean()), vertex_error_mm=vertex_err, ricp_iterations=fit.iterations,
         nicp_steps=deformed.steps, gicp_h2p_mm=g_h2p * mm, gicp_p2h_mm=g_p2h * mm,
         ricp_h2p_mm=r_h2p * mm, ricp_p2h_mm=r_p2h * mm, ricp_transform=fit.transform,
-        deformed_region=deformed.vertices, correspondences=corr.points)
+        deformed_region=deformed.vertices, correspondences=corr.points, scan_region=region)
 
 
 def _single_threaded():
@@ -433,21 +465,18 @@ class RegionPool:
                                          initializer=_init_region_process, initargs=(os.getpid(),))
 
     def evaluate(self, tasks: list[_RegionTask], query_all: SurfaceQuery | None = None) -> dict[str, RegionResult]:
-        from realy_build.core import geometry
+        def size(t: _RegionTask) -> int:
+            r = t.regions
+            return r.size_hint(t.name) if isinstance(r, RegionFiles) else 40 * r[t.name].vertices.shape[0]
 
-        order = sorted(tasks, key=lambda t: -t.region.vertices.shape[0])  # largest first
+        order = sorted(tasks, key=lambda t: -size(t))  # largest first
         futures = {t.name: self._pool.submit(_evaluate_region, t) for t in order[1:]}
         results = {}
         try:
-            limit = _single_threaded()
-            try:
-                results[order[0].name] = _evaluate_region(order[0], query_all)
-                for t in reversed(order[1:]):  # a region no process has started yet: do it here
-                    if futures[t.name].cancel():
-                        results[t.name] = _evaluate_region(t, query_all)
-            finally:
-                limit.restore_original_limits()
-                geometry.set_query_threads(-1)
+            results[order[0].name] = _evaluate_region(order[0], query_all)
+            for t in reversed(order[1:]):  # a region no process has started yet: do it here
+                if futures[t.name].cancel():
+                    results[t.name] = _evaluate_region(t, query_all)
             for name, fut in futures.items():
                 if name not in results:
                     results[name] = fut.result()
@@ -476,11 +505,16 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
                      pool: RegionPool | None = None) -> SubjectResult:
     """Run gICP, rICP and bICP for one prediction against one subject's ground truth; with a
     :class:`RegionPool`, the regions run in its processes. The numbers are the same bit for bit
-    either way: every region runs with one BLAS thread (which is also faster here)."""
-    from threadpoolctl import threadpool_limits
+    either way: every region runs with one BLAS thread and single-threaded nearest-point queries
+    (which is also faster here)."""
+    from realy_build.core import geometry
 
-    with threadpool_limits(limits=1):
+    limit = _single_threaded()
+    try:
         return _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend, pool)
+    finally:
+        limit.restore_original_limits()
+        geometry.set_query_threads(-1)
 
 
 def _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend,
@@ -506,11 +540,17 @@ def _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, sub
     kp_g = G.apply(kp_pred)
     bicp_faces = faces if topology.mask_faces is None else faces[topology.mask_faces]
     result = SubjectResult(subject=subject or str(gt.subject_id), subject_id=gt.subject_id, gicp_transform=G)
-    tasks = [_RegionTask(name, gt.regions[name], Vg, faces, bicp_faces, kp_g, kp_gt, gt.mm_per_unit, protocol, backend)
-             for name in regions]
+    def regions_of(name: str) -> dict:  # what a task carries: the lazy files, or its own region only
+        return gt.regions if isinstance(gt.regions, RegionFiles) else {name: gt.regions[name]}
+
+    tasks = [_RegionTask(name, regions_of(name), Vg, faces, bicp_faces, kp_g, kp_gt, gt.mm_per_unit, protocol,
+                         backend) for name in regions]
     query_all = backend.surface_query(Vg, faces)
     if pool is not None and len(tasks) > 1:
         result.regions.update(pool.evaluate(tasks, query_all))
+        for name, rr in result.regions.items():  # the regions read by the other processes
+            if rr.scan_region is not None and name not in gt.regions:
+                gt.regions[name] = rr.scan_region
     else:
         for task in tasks:
             result.regions[task.name] = _evaluate_region(task, query_all)

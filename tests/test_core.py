@@ -351,7 +351,7 @@ def test_nicp_landmark_stage_shortcut_matches_the_full_solve(with_island):
               NicpStage(stiffness=20.0, landmark_weight=5.0, landmark_decay=0.9, epsilon=1e-4, max_steps=3)]
     tgt = SurfaceTarget(v + [0.0, 0.0, 0.05], f)
     fast = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets,
-                solver=ReusingSolver(rtol=1e-12, refactor_after=12))
+                solver=ReusingSolver(rtol=1e-12, refactor_after=12, block=4))  # the same ordering as the full solve
     full = nicp(v, f, tgt, stages, landmark_indices=lmk, landmark_targets=targets, reuse_factorization=False)
     assert fast.steps == full.steps == 4
     np.testing.assert_allclose(fast.vertices, full.vertices, atol=1e-8)

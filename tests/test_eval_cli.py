@@ -374,3 +374,67 @@ def test_help_mentions_every_output(capsys):
                  "--workers", "--protocol", "--no_plots", "--no_error_maps"):
         assert flag in text
     assert "exit code" in text
+
+
+def test_region_workers_give_the_same_numbers_bit_for_bit(synth_bench, realy_eval, baseline, tmp_path):
+    """--region_workers (the four regions of a subject in up to 4 processes) changes no number: the
+    baseline ran with this machine's default; 1 and 3 region processes give exactly its results."""
+    preds = copy_predictions(synth_bench.predictions, tmp_path / "pred", {"1": "1", "3": "3"})
+    for n in ("1", "3"):
+        run = realy_eval([*synth_bench.args(preds), "--region_workers", n, *FAST], tmp_path / f"out{n}")
+        assert run.code == 0, run.err
+        for sid in ("1", "3"):
+            assert_same_errors(errors_of(run, sid), errors_of(baseline, sid), rtol=0.0)
+            for region in REGIONS:
+                a, b = run.subjects[sid]["regions"][region], baseline.subjects[sid]["regions"][region]
+                assert a == b, (n, sid, region)
+
+
+def test_region_workers_out_of_range_is_a_usage_error(synth_bench, realy_eval, tmp_path):
+    for bad in ("0", "5", "two"):
+        run = realy_eval([*synth_bench.args(), "--region_workers", bad, *FAST], tmp_path / f"out{bad}")
+        assert run.code == 2 and "--region_workers" in run.err and "Traceback" not in run.err
+
+
+@pytest.mark.slow
+def test_a_killed_region_process_fails_its_subject_and_the_next_gets_new_ones(synth_bench, tmp_path):
+    """SIGKILL to the region process while subject 1 is evaluated: subject 1 fails with one line
+    naming it and what happened, subject 2 is evaluated with new region processes, exit code 1."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    preds = copy_predictions(synth_bench.predictions, tmp_path / "pred", {"1": "1", "2": "2"})
+    save = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "realy_eval.cli", *synth_bench.args(preds), "--save", str(save),
+                             "--region_workers", "2", "--quiet", *FAST], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+
+    def forks() -> list[str]:  # children with the command's own command line (not a git run at import)
+        try:
+            me = Path(f"/proc/{proc.pid}/cmdline").read_bytes()
+            return [k for k in children.read_text().split() if Path(f"/proc/{k}/cmdline").read_bytes() == me]
+        except OSError:
+            return []
+
+    killed = None
+    deadline = time.monotonic() + 120
+    while killed is None and proc.poll() is None and time.monotonic() < deadline:
+        kids = forks()
+        if kids:
+            killed = int(kids[0])
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.005)
+    out, err = proc.communicate(timeout=300)
+    assert killed is not None, "no region process appeared"
+    assert proc.returncode == 1, err
+    failed = [line for line in err.splitlines() if line.startswith("realy-eval: failed:")]
+    assert failed == [f"realy-eval: failed: subject 1: {preds / '1.obj'}: a region process stopped (killed, out of "
+                      "memory or crashed); run with --region_workers 1 to see why"], err
+    assert "Traceback" not in err
+    results = json.loads((save / "results.json").read_text())
+    status = {s["subject"]: s["status"] for s in results["subjects"]}
+    assert status == {"1": "failed", "2": "ok"}

@@ -99,3 +99,47 @@ def test_baseline_backend_gives_the_same_numbers(bench, topology):
     slow = evaluate_subject(pred, topology, gt, REALY, backend=BASELINE).errors_mm
     for r in REGIONS:
         assert slow[r] == pytest.approx(fast[r], rel=1e-4)
+
+
+def test_regions_in_parallel_give_the_same_numbers_bit_for_bit(bench, topology):
+    """A RegionPool (the largest region here, the others in forked processes, each region read where
+    it runs) gives exactly the serial numbers, vertex errors included, and fills the lazy regions."""
+    from realy_eval.pipeline import RegionFiles, RegionPool
+
+    pred = _retopo(bench, 2)
+    scales = np.loadtxt(bench / "metrical_scale.txt", ndmin=1)
+    serial = evaluate_subject(pred, topology, _gt(bench, 1), REALY)
+    gt = load_ground_truth(1, bench / "REALY_HIFI3D_keypoints", bench / "REALY_scan_region", scales, REALY, lazy=True)
+    assert isinstance(gt.regions, RegionFiles) and len(gt.regions) == 0  # nothing read yet
+    with RegionPool(3) as pool:
+        par = evaluate_subject(pred, topology, gt, REALY, pool=pool)
+        again = evaluate_subject(pred, topology, gt, REALY, pool=pool)  # the pool is reused
+    assert sorted(gt.regions) == sorted(REGIONS)  # the regions read by the other processes came back
+    for r in REGIONS:
+        a, b = serial.regions[r], par.regions[r]
+        assert a.error_mm == b.error_mm == again.regions[r].error_mm
+        assert a.nicp_steps == b.nicp_steps and a.ricp_iterations == b.ricp_iterations
+        np.testing.assert_array_equal(a.vertex_error_mm, b.vertex_error_mm)
+        np.testing.assert_array_equal(gt.regions[r].vertices, serial.regions[r].scan_region.vertices)
+
+
+def test_a_bad_region_read_in_a_region_process_is_the_subjects_one_line_error(bench, topology, tmp_path):
+    """A region file that turns out unreadable where it is read (a region process) comes back as the
+    same InputError, naming the subject and the file, not as a crashed pool."""
+    import shutil
+
+    from realy_build.core.errors import InputError
+    from realy_eval.pipeline import RegionPool
+
+    regions = tmp_path / "regions"
+    shutil.copytree(bench / "REALY_scan_region", regions)
+    (regions / "1" / "nose.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")  # face refers to a vertex not there
+    scales = np.loadtxt(bench / "metrical_scale.txt", ndmin=1)
+    gt = load_ground_truth(1, bench / "REALY_HIFI3D_keypoints", regions, scales, REALY, subject="s1", lazy=True)
+    with RegionPool(2) as pool:
+        with pytest.raises(InputError) as exc:
+            evaluate_subject(_retopo(bench, 1), topology, gt, REALY, pool=pool)
+        line = exc.value.line()
+        assert line.startswith("subject s1: ") and "nose.obj" in line and line.count("subject") == 1
+        ok = evaluate_subject(_retopo(bench, 1), topology, _gt(bench, 1), REALY, pool=pool)  # pool still works
+    assert all(np.isfinite(ok.regions[r].error_mm) for r in REGIONS)

@@ -4,7 +4,8 @@ and the numpy-only modules imported with scipy, libigl, cholespy, trimesh and bp
 Layers, lowest first (a module imports its own layer or lower ones, never a higher one):
 
 0. files: formats and numpy-only helpers (imported inside Blender's own Python)
-1. core: geometry, NICP, solvers, figures (numpy, scipy, libigl, cholespy; trimesh as a baseline)
+1. core: geometry, NICP, solvers, figures (numpy, scipy, libigl, cholespy, cvxopt's CHOLMOD, pymetis;
+   trimesh as a baseline)
 2. inputs: templates, template masks, detectors, render settings and view planning, the Blender scene
 3. stages: align, wrap, masks, synth, render (views); a stage never imports another stage
 4. pipelines and CLIs: where stages and the evaluation meet
@@ -55,8 +56,8 @@ LAYERS["realy_eval"] = LAYERS.pop("realy_eval.")
 #: Third-party imports allowed per layer (the standard library is always allowed).
 THIRD_PARTY = {
     FILES: {"numpy"},
-    CORE: {"numpy", "scipy", "igl", "cholespy", "trimesh", "matplotlib"},
-    EVAL: {"numpy", "scipy", "igl", "cholespy", "trimesh", "matplotlib", "tqdm", "threadpoolctl"},
+    CORE: {"numpy", "scipy", "igl", "cholespy", "cvxopt", "pymetis", "trimesh", "matplotlib"},
+    EVAL: {"numpy", "scipy", "igl", "cholespy", "cvxopt", "pymetis", "trimesh", "matplotlib", "tqdm", "threadpoolctl"},
 }
 BPY = {"bpy", "mathutils"}
 BPY_MODULES = {"realy_build.rendering.scene", "realy_build.rendering.views"}
@@ -188,7 +189,7 @@ def test_allowed_imports_pass():
 
 BLOCKER = """
 import importlib.abc, sys
-BLOCKED = {"scipy", "igl", "cholespy", "trimesh", "bpy", "mathutils", "matplotlib", "cv2"}
+BLOCKED = {"scipy", "igl", "cholespy", "cvxopt", "pymetis", "trimesh", "bpy", "mathutils", "matplotlib", "cv2"}
 class Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name.split(".")[0] in BLOCKED:

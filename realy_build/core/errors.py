@@ -32,6 +32,9 @@ class SubjectError(Exception):
         self.subject = None if subject is None else str(subject)
         super().__init__(self.line())
 
+    def __reduce__(self):  # rebuilt from its parts when it crosses a process boundary
+        return (type(self), (self.problem, self.path, self.subject))
+
     def line(self) -> str:
         parts = []
         if self.subject is not None:

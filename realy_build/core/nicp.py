@@ -168,7 +168,8 @@ def _landmark_only_solve(L: sp.csr_matrix, G2: tuple, alpha2: float, landmarks: 
     free[lm] = False
     fr = np.flatnonzero(free)
     try:
-        Z = _Factor(L[fr][:, fr]).solve(L[fr][:, lm].toarray()) if fr.size else np.zeros((0, lm.size))
+        LFF = L[fr][:, fr]
+        Z = _Factor(LFF).solve_checked(LFF, L[fr][:, lm].toarray(), 1e-8) if fr.size else np.zeros((0, lm.size))
     except ValueError:
         return None
     schur = L[lm][:, lm].toarray() - L[lm][:, fr] @ Z

@@ -47,6 +47,10 @@ except ImportError:  # pragma: no cover
 _CHOLMOD_LONG, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 2, 1, 0, 0
 
 
+#: a factor whose reciprocal condition estimate is below this is taken as singular
+SINGULAR_RCOND = 1e-12
+
+
 class _CSparse(ctypes.Structure):  # cholmod_sparse
     _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
                 ("p", ctypes.c_void_p), ("i", ctypes.c_void_p), ("nz", ctypes.c_void_p), ("x", ctypes.c_void_p),
@@ -62,6 +66,30 @@ class _CDense(ctypes.Structure):  # cholmod_dense
 
 class _CFactorHead(ctypes.Structure):  # the first fields of cholmod_factor
     _fields_ = [("n", ctypes.c_size_t), ("minor", ctypes.c_size_t)]
+
+
+class _CMethod(ctypes.Structure):  # cholmod_method_struct (CHOLMOD 3.x)
+    _fields_ = [("lnz", ctypes.c_double), ("fl", ctypes.c_double), ("prune_dense", ctypes.c_double),
+                ("prune_dense2", ctypes.c_double), ("nd_oksep", ctypes.c_double), ("other_1", ctypes.c_double * 4),
+                ("nd_small", ctypes.c_size_t), ("other_2", ctypes.c_size_t * 4), ("aggressive", ctypes.c_int),
+                ("order_for_lu", ctypes.c_int), ("nd_compress", ctypes.c_int), ("nd_camd", ctypes.c_int),
+                ("nd_components", ctypes.c_int), ("ordering", ctypes.c_int), ("other_3", ctypes.c_size_t * 4)]
+
+
+class _CCommonHead(ctypes.Structure):  # the first fields of cholmod_common (CHOLMOD 3.x), up to method[]
+    _fields_ = [("dbound", ctypes.c_double), ("grow0", ctypes.c_double), ("grow1", ctypes.c_double),
+                ("grow2", ctypes.c_size_t), ("maxrank", ctypes.c_size_t), ("supernodal_switch", ctypes.c_double),
+                ("supernodal", ctypes.c_int), ("final_asis", ctypes.c_int), ("final_super", ctypes.c_int),
+                ("final_ll", ctypes.c_int), ("final_pack", ctypes.c_int), ("final_monotonic", ctypes.c_int),
+                ("final_resymbol", ctypes.c_int), ("zrelax", ctypes.c_double * 3), ("nrelax", ctypes.c_size_t * 3),
+                ("prefer_zomplex", ctypes.c_int), ("prefer_upper", ctypes.c_int),
+                ("quick_return_if_not_posdef", ctypes.c_int), ("prefer_binary", ctypes.c_int), ("print", ctypes.c_int),
+                ("precise", ctypes.c_int), ("try_catch", ctypes.c_int), ("error_handler", ctypes.c_void_p),
+                ("nmethods", ctypes.c_int), ("current", ctypes.c_int), ("selected", ctypes.c_int),
+                ("method", _CMethod * 10)]
+
+
+_CHOLMOD_GIVEN, _CHOLMOD_AMD = 1, 2
 
 
 class _Cholmod:
@@ -106,10 +134,28 @@ class _Cholmod:
         lib.cholmod_l_solve.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(_CDense), ctypes.c_void_p]
         lib.cholmod_l_free_dense.argtypes = [ctypes.POINTER(ctypes.POINTER(_CDense)), ctypes.c_void_p]
         lib.cholmod_l_free_factor.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_void_p]
+        lib.cholmod_l_rcond.restype = ctypes.c_double
+        lib.cholmod_l_rcond.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
         self.lib = lib
         self.common = ctypes.create_string_buffer(1 << 16)  # cholmod_common is ~2 KB; cholmod_l_start fills it
         if not lib.cholmod_l_start(self.common):
             raise ImportError("cholmod_l_start failed")
+        # With an ordering given, CHOLMOD by default also tries AMD and keeps the better; METIS' is
+        # better on these systems (BENCHMARKS.md), so only the given one is used. The fields are
+        # set only if the defaults read back as documented, i.e. the layout is the one assumed.
+        head = _CCommonHead.from_buffer(self.common)
+        self.given_only = (head.grow0 == 1.2 and head.grow1 == 1.2 and head.grow2 == 5 and head.maxrank == 8
+                           and head.supernodal_switch == 40.0 and list(head.zrelax) == [0.8, 0.1, 0.05]
+                           and list(head.nrelax) == [4, 16, 48] and head.nmethods == 0
+                           and head.method[0].ordering == _CHOLMOD_GIVEN and head.method[1].ordering == _CHOLMOD_AMD)
+        self._head = head
+        if self.given_only:
+            head.print = 0  # CHOLMOD's own warnings ("matrix not positive definite") are ours to report
+
+    def methods(self, given_only: bool) -> None:
+        """Only the given ordering (True), or CHOLMOD's default choice (False)."""
+        if self.given_only:
+            self._head.nmethods = 1 if given_only else 0
 
 
 class _Symbolic:
@@ -130,9 +176,13 @@ class _Symbolic:
         self._values = np.zeros(self.indices.size)
         self._A = self._wrap()
         perm = None if ordering is None else np.ascontiguousarray(ordering, dtype=np.int64)
-        self.L = ctypes.c_void_p(lib.lib.cholmod_l_analyze_p(
-            ctypes.byref(self._A), None if perm is None else perm.ctypes.data_as(ctypes.c_void_p), None, 0,
-            lib.common))
+        lib.methods(given_only=perm is not None)
+        try:
+            self.L = ctypes.c_void_p(lib.lib.cholmod_l_analyze_p(
+                ctypes.byref(self._A), None if perm is None else perm.ctypes.data_as(ctypes.c_void_p), None, 0,
+                lib.common))
+        finally:
+            lib.methods(given_only=False)
         if not self.L.value:
             raise ValueError("CHOLMOD could not analyse the matrix")
 
@@ -151,6 +201,11 @@ class _Symbolic:
         self._lib.lib.cholmod_l_factorize(ctypes.byref(self._A), self.L, self._lib.common)
         if _CFactorHead.from_address(self.L.value).minor < self.n:
             raise ValueError("matrix is not positive definite")
+        # A singular matrix (a planar region's free row, a piece with no data) can pass with a pivot
+        # that is rounding noise: CHOLMOD's estimate (min/max diagonal of L, squared) is ~1e-16
+        # then, ~1e-3 on the NICP systems of real regions.
+        if not self._lib.lib.cholmod_l_rcond(self.L, self._lib.common) > SINGULAR_RCOND:
+            raise ValueError("matrix is not positive definite (singular to working precision)")
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b2 = np.asfortranarray(b.reshape(self.n, -1), dtype=np.float64)
@@ -222,6 +277,17 @@ class _Factor:
     def symbolic(self) -> _Symbolic | None:
         return self._sym
 
+    def solve_checked(self, K: sp.spmatrix, b: np.ndarray, rtol: float = 1e-6) -> np.ndarray:
+        """``solve(b)``, or ValueError when ``K x = b`` is not met to ``rtol``: a singular matrix
+        (a planar region's free row, a piece without data) can pass a supernodal factorisation with a
+        pivot that is rounding noise, and then only the residual tells."""
+        x = self.solve(b)
+        bn = np.linalg.norm(b, axis=0)
+        rn = np.linalg.norm(np.asarray(K @ x).reshape(b.shape) - b, axis=0)
+        if not np.all(np.isfinite(rn)) or np.any(rn > rtol * np.where(bn > 0, bn, 1.0)):
+            raise ValueError("matrix is singular (the solve does not meet its equations)")
+        return x
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(b, dtype=np.float64)
         if self._sym is not None:
@@ -255,8 +321,11 @@ class ReusingSolver:
         self.n_cg_iterations = 0
 
     def _refactor(self, K):
-        # the symbolic analysis (ordering, supernodes) is kept while K's pattern stays the same
-        self._factor = _Factor(K, self._factor.symbolic if self._factor is not None else None, self.block)
+        # the symbolic analysis (ordering, supernodes) is kept while K's pattern stays the same; it
+        # holds the numeric factor too, so a failed factorisation leaves no factor to precondition with
+        symbolic = self._factor.symbolic if self._factor is not None else None
+        self._factor = None
+        self._factor = _Factor(K, symbolic, self.block)
         self._stale = False
         self.n_factorizations += 1
 
@@ -269,15 +338,22 @@ class ReusingSolver:
         rhs = np.asarray(rhs, dtype=np.float64)
         if not self.reuse or self._factor is None or self._stale or x0 is None or x0.shape != rhs.shape:
             self._refactor(K)
-            return self._factor.solve(rhs)
+            return self._checked(K, rhs)
         before = self.n_cg_iterations
         x = self._block_pcg(K, rhs, np.array(x0, dtype=np.float64))
         if self.n_cg_iterations - before > self.refactor_after:
             self._stale = True
         if x is None:
             self._refactor(K)
-            return self._factor.solve(rhs)
+            return self._checked(K, rhs)
         return x
+
+    def _checked(self, K, rhs):
+        try:
+            return self._factor.solve_checked(K, rhs, max(self.rtol, 1e-9) * 10)
+        except ValueError:
+            self._factor = None
+            raise
 
     def _block_pcg(self, K, b, x):
         """Preconditioned CG on every column at once; None if not converged in ``max_cg`` steps."""
