@@ -390,10 +390,15 @@ def test_region_workers_give_the_same_numbers_bit_for_bit(synth_bench, realy_eva
                 assert a == b, (n, sid, region)
 
 
-def test_region_workers_out_of_range_is_a_usage_error(synth_bench, realy_eval, tmp_path):
+def test_region_workers_out_of_range_is_a_usage_error(synth_bench, tmp_path, capsys):
+    from realy_eval.cli import main
+
     for bad in ("0", "5", "two"):
-        run = realy_eval([*synth_bench.args(), "--region_workers", bad, *FAST], tmp_path / f"out{bad}")
-        assert run.code == 2 and "--region_workers" in run.err and "Traceback" not in run.err
+        with pytest.raises(SystemExit) as exc:  # argparse's own exit, as for every flag
+            main([*synth_bench.args(), "--region_workers", bad, "--save", str(tmp_path / f"out{bad}"), *FAST])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and "--region_workers" in err and "Traceback" not in err, err
+        assert not (tmp_path / f"out{bad}").exists()
 
 
 @pytest.mark.slow
