@@ -428,14 +428,16 @@ def _evaluate_region(task: _RegionTask, query_all: SurfaceQuery | None = None) -
         deformed_region=deformed.vertices, correspondences=corr.points, scan_region=region)
 
 
-def _single_threaded():
-    """One BLAS thread and single-threaded nearest-point queries while several processes share the cores."""
+def _single_threaded(queries_too: bool = True):
+    """One BLAS thread (the numbers then do not depend on the threads: BLAS kernels round by their
+    partition) and, while several processes share the cores, single-threaded nearest-point queries
+    (their answers are the same on any number of threads)."""
     from threadpoolctl import threadpool_limits
 
     from realy_build.core import geometry
 
     limit = threadpool_limits(limits=1)
-    geometry.set_query_threads(1)
+    geometry.set_query_threads(1 if queries_too else -1)
     return limit
 
 
@@ -505,11 +507,10 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
                      pool: RegionPool | None = None) -> SubjectResult:
     """Run gICP, rICP and bICP for one prediction against one subject's ground truth; with a
     :class:`RegionPool`, the regions run in its processes. The numbers are the same bit for bit
-    either way: every region runs with one BLAS thread and single-threaded nearest-point queries
-    (which is also faster here)."""
+    either way: every region runs with one BLAS thread (which is also faster here)."""
     from realy_build.core import geometry
 
-    limit = _single_threaded()
+    limit = _single_threaded(queries_too=pool is not None)
     try:
         return _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend, pool)
     finally:

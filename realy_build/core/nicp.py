@@ -138,14 +138,22 @@ class _FixedPattern:
         self.indptr, self.indices = indptr.astype(np.int32), indices
         self.shape = (4 * n, 4 * n)
         self._a = a
+        self._blk_flat = self._blk_pos.ravel()
+        self._diag_idx = (np.arange(n)[:, None] * 16 + a * 5).ravel()  # (i, a, a) in the flat blocks
+        self._stiff: tuple | None = None  # (key, values with the off-diagonal stiffness, block diagonals)
 
     def matrix(self, stiffness2: float, G2: tuple, h: np.ndarray, c: np.ndarray) -> sp.csr_matrix:
-        g = np.asarray(G2, dtype=np.float64)
-        data = np.empty(self.indices.size)
-        data[self._off_pos] = stiffness2 * (self._off_val[:, None] * g)
-        blocks = c[:, None, None] * h[:, :, None] * h[:, None, :]
-        blocks[:, self._a, self._a] += stiffness2 * (self._diag_val[:, None] * g)
-        data[self._blk_pos] = blocks
+        key = (float(stiffness2), tuple(G2))
+        if self._stiff is None or self._stiff[0] != key:  # the stiffness part changes once a stage
+            g = np.asarray(G2, dtype=np.float64)
+            base = np.zeros(self.indices.size)
+            base[self._off_pos] = stiffness2 * (self._off_val[:, None] * g)
+            self._stiff = (key, base, (stiffness2 * (self._diag_val[:, None] * g)).ravel())
+        _, base, diag = self._stiff
+        data = base.copy()
+        blocks = (c[:, None, None] * h[:, :, None] * h[:, None, :]).ravel()
+        blocks[self._diag_idx] += diag
+        data[self._blk_flat] = blocks
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
 
