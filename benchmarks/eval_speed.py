@@ -8,7 +8,8 @@ topology, and times per subject, in one run:
   one factorisation reused as CG preconditioner across NICP steps), reading the inputs included;
 * the straightforward baseline: the same pipeline with trimesh ``nearest.on_surface`` and a fresh
   ``scipy.sparse.linalg.spsolve`` at every NICP step, as the REALY code works;
-* ours using both cores for one subject (``RegionPool(2)``: the four regions in two processes);
+* ours using both cores for one subject: ``RegionPool(2)`` (the four regions in two processes)
+  and ``RegionPool(3)`` (three, realy-eval's default on 2 cores);
 * the batch throughput of ``realy-eval --workers 2`` (both cores) on the same subjects.
 
 ``--large``: one subject the size of a real REALY scan (density 4: ~134k scan-region vertices),
@@ -103,8 +104,9 @@ def _one(args) -> int:
 def _profile_regions(bench: Path, pred_dir: Path, topo, sid: int) -> dict:
     """Seconds per region and, inside bICP, in factorisations, solves and everything else."""
     import realy_build.core.sparse_solve as ss
+    import realy_eval.pipeline as pipeline
 
-    spent = {"factor": 0.0, "solve": 0.0}
+    spent = {"factor": 0.0, "solve": 0.0, "ricp": 0.0, "nicp": 0.0}
 
     def timed(name, fn):
         def wrapper(*a, **k):
@@ -115,12 +117,13 @@ def _profile_regions(bench: Path, pred_dir: Path, topo, sid: int) -> dict:
                 spent[name] += time.perf_counter() - t
         return wrapper
 
-    orig = ss._Symbolic.factor, ss._Symbolic.solve
+    orig = ss._Symbolic.factor, ss._Symbolic.solve, pipeline.ricp, pipeline.nicp
     ss._Symbolic.factor, ss._Symbolic.solve = timed("factor", orig[0]), timed("solve", orig[1])
+    pipeline.ricp, pipeline.nicp = timed("ricp", orig[2]), timed("nicp", orig[3])
     out = {}
     try:
         for r in REGIONS:
-            spent.update(factor=0.0, solve=0.0)
+            spent.update(factor=0.0, solve=0.0, ricp=0.0, nicp=0.0)
             t0 = time.perf_counter()
             protocol = PROTOCOLS["realy"]
             gt = load_ground_truth(sid, bench / "REALY_HIFI3D_keypoints", bench / "REALY_scan_region",
@@ -129,10 +132,11 @@ def _profile_regions(bench: Path, pred_dir: Path, topo, sid: int) -> dict:
             res = evaluate_subject(read_obj(pred_dir / f"{sid}.obj").vertices, topo, gt, protocol, regions=(r,))
             out[r] = {"vertices": int(gt.regions[r].vertices.shape[0]), "read_all_s": round(t_read, 3),
                       "region_s": round(time.perf_counter() - t0 - t_read, 3),
+                      "ricp_s": round(spent["ricp"], 3), "bicp_nicp_s": round(spent["nicp"], 3),
                       "factorisations_s": round(spent["factor"], 3), "solves_s": round(spent["solve"], 3),
                       "nicp_steps": res.regions[r].nicp_steps, "ricp_iterations": res.regions[r].ricp_iterations}
     finally:
-        ss._Symbolic.factor, ss._Symbolic.solve = orig
+        ss._Symbolic.factor, ss._Symbolic.solve, pipeline.ricp, pipeline.nicp = orig
     return out
 
 
@@ -151,7 +155,7 @@ def large(args) -> int:
         write_obj(pred_dir / "1.obj", mean.copy(move.apply(mean.vertices)))
     results = {"machine": machine_info(("numpy", "scipy", "libigl", "cholespy", "cvxopt", "pymetis")),
                "case": f"1 subject, HIFI3D template, density 4, seed {args.seed}; HIFI3D mean-face prediction"}
-    for label, procs in (("one_process", 1), ("both_cores", 2)):
+    for label, procs in (("one_process", 1), ("both_cores", 2), ("three_processes", 3)):
         runs = []
         for _ in range(args.repeats):
             out = subprocess.run([sys.executable, __file__, "--realy-data", str(args.realy_data),
@@ -180,7 +184,9 @@ def large(args) -> int:
         results["official_vs_ours_max_rel"] = rel
         print(f"official: {off['wall_seconds']:.1f} s (wall, interpreter start included); x"
               f"{off['wall_seconds'] / results['one_process']['best_s']:.1f} one process, "
-              f"x{off['wall_seconds'] / results['both_cores']['best_s']:.1f} both cores; max |rel diff| {rel:.1e}")
+              f"x{off['wall_seconds'] / results['both_cores']['best_s']:.1f} both cores (2 processes), "
+              f"x{off['wall_seconds'] / results['three_processes']['best_s']:.1f} (3 processes, the default); "
+              f"max |rel diff| {rel:.1e}")
     if args.out:
         args.out.write_text(json.dumps(results, indent=1))
     return 0
@@ -217,6 +223,8 @@ def main(argv=None) -> int:
         ours = [time_subject(bench, pred_dir, sid, topo, FAST) for sid in range(1, args.subjects + 1)]
         with RegionPool(2) as pool:
             both = [time_subject(bench, pred_dir, sid, topo, FAST, pool) for sid in range(1, args.subjects + 1)]
+        with RegionPool(3) as pool:  # realy-eval's default on 2 cores
+            three = [time_subject(bench, pred_dir, sid, topo, FAST, pool) for sid in range(1, args.subjects + 1)]
         base = [time_subject(bench, pred_dir, sid, topo, BASELINE) for sid in range(1, args.baseline_subjects + 1)]
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "realy_eval.cli",
@@ -235,19 +243,23 @@ def main(argv=None) -> int:
             "both_cores_seconds": [b["seconds"] for b in both],
             "both_cores_mean_s": float(np.mean([b["seconds"] for b in both])),
             "both_cores_same_numbers": all(b["errors_mm"] == o["errors_mm"] for b, o in zip(both, ours)),
+            "three_processes_seconds": [b["seconds"] for b in three],
+            "three_processes_mean_s": float(np.mean([b["seconds"] for b in three])),
+            "three_processes_same_numbers": all(b["errors_mm"] == o["errors_mm"] for b, o in zip(three, ours)),
             "baseline_mean_s": float(np.mean([b["seconds"] for b in base])) if base else None,
             "speedup_same_subjects": float(np.sum([b["seconds"] for b in base]) / np.sum(same)) if base else None,
             "batch_workers2_s_per_subject": batch,
-            "max_rel_diff_baseline_vs_ours": float(max(abs(b["errors_mm"][r] - ours[i]["errors_mm"][r])
+            "max_rel_diff_baseline_vs_ours": float(max((abs(b["errors_mm"][r] - ours[i]["errors_mm"][r])
                                                        / ours[i]["errors_mm"][r]
-                                                       for i, b in enumerate(base) for r in REGIONS), default=0.0),
+                                                       for i, b in enumerate(base) for r in REGIONS), default=0.0)),
         }
         results["topologies"][name] = entry
         print(f"{name:7s} pred {entry['prediction_vertices']:6d} v, "
               f"scan regions {entry['scan_region_vertices_per_subject']}"
               f" v: ours {entry['ours_mean_s']:.1f} s/subject (1 process),"
-              f" {entry['both_cores_mean_s']:.1f} s (both cores,"
-              f" same numbers: {entry['both_cores_same_numbers']}), {batch:.1f} s/subject (--workers 2);"
+              f" {entry['both_cores_mean_s']:.1f} s (2 processes), {entry['three_processes_mean_s']:.1f} s (3),"
+              f" same numbers: {entry['both_cores_same_numbers'] and entry['three_processes_same_numbers']},"
+              f" {batch:.1f} s/subject (--workers 2);"
               f" baseline {entry['baseline_mean_s'] or float('nan'):.1f} s/subject;"
               f" speed-up x{entry['speedup_same_subjects'] or float('nan'):.1f};"
               f" max |rel diff| {entry['max_rel_diff_baseline_vs_ours']:.1e}", flush=True)

@@ -122,9 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=guard.number_type(integer=True, minimum=1, maximum=MAX_WORKERS), default=1,
                    help=f"subjects evaluated in parallel, 1 to {MAX_WORKERS} (default: %(default)s)")
     p.add_argument("--region_workers", type=guard.number_type(integer=True, minimum=1, maximum=4), default=None,
-                   help="processes for the four regions of one subject, 1 to 4 (default: the cores left per "
-                        "--workers, at most 4: on 2 cores, 2 with --workers 1 and 1 with --workers 2); the "
-                        "numbers do not depend on it")
+                   help="processes for the four regions of one subject, 1 to 4 (default: one more than the "
+                        "cores per --workers, at most 4, or 1 below 2 cores per worker: on 2 cores, 3 with "
+                        "--workers 1 and 1 with --workers 2); the numbers do not depend on it")
     p.add_argument("--save_meshes", action="store_true",
                    help="also write the aligned predictions and deformed scan regions (region_align_save/)")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG plots")
@@ -261,10 +261,15 @@ def _init_worker(state: dict, pooled: bool = False, parent_pid: int | None = Non
 
 
 def default_region_workers(workers: int, cores: int | None = None) -> int:
-    """Region processes per subject when --region_workers is not given: the cores left per subject worker."""
+    """Region processes per subject when --region_workers is not given: 1 when each subject worker
+    has less than 2 cores, else one more than its cores (at most 4). The regions differ in cost
+    (the forehead takes 2-3 times the nose), so with one process per core one of them waits for the
+    last region; a third process on 2 cores lets the system share them out (BENCHMARKS.md: 8.1 ->
+    7.4 s for one 134k-vertex subject). Every process runs one BLAS thread."""
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(4, cores // max(1, workers)))
+    per_worker = cores // max(1, workers)
+    return 1 if per_worker < 2 else min(4, per_worker + 1)
 
 
 def _region_pool():

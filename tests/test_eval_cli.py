@@ -443,3 +443,14 @@ def test_a_killed_region_process_fails_its_subject_and_the_next_gets_new_ones(sy
     results = json.loads((save / "results.json").read_text())
     status = {s["subject"]: s["status"] for s in results["subjects"]}
     assert status == {"1": "failed", "2": "ok"}
+
+
+def test_default_region_workers_follow_the_cores_per_subject_worker():
+    from realy_eval.cli import default_region_workers
+
+    assert default_region_workers(1, cores=2) == 3  # one more than the cores: the regions differ in cost
+    assert default_region_workers(2, cores=2) == 1  # one core per subject worker: regions one after another
+    assert default_region_workers(1, cores=1) == 1
+    assert default_region_workers(1, cores=16) == 4  # four regions at most
+    assert default_region_workers(4, cores=8) == 3
+    assert default_region_workers(3, cores=8) == 3
