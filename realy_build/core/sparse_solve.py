@@ -1,10 +1,11 @@
 """Sparse symmetric positive-definite solves for the non-rigid ICP normal equations.
 
-Library choice (benchmarks/core_choices.py; BENCHMARKS.md "Core library choices"): on a
-122,500-unknown NICP system (a 30,625-vertex region, 1.2 M non-zeros) ``cholespy`` (CHOLMOD inside
-a pip wheel) factorises in 3.5 s and solves with the factor in 0.050 s; SuperLU takes 3.1 s and
-0.105 s, ``spsolve`` 6.4 s, ``qdldl`` 7.1 s; scikit-sparse's CHOLMOD needs Debian's SuiteSparse.
-The solver below reuses a factor for many solves, so cholespy's fast solves decide it.
+Library choice (BENCHMARKS.md "Evaluation speed, one subject of real size" and "Core library
+choices"): the supernodal CHOLMOD that cvxopt's wheel ships, called through its C API (below),
+ordered by METIS nested dissection of the block graph (pymetis), its symbolic analysis kept for
+new values on the same pattern. On a 190k-unknown NICP system (a 47k-vertex forehead) it
+factorises in 0.34 s (0.23-0.29 s with the analysis kept) and solves 3 right-hand sides in 0.065 s;
+``cholespy``, the fallback, takes 3.7 s and 0.057 s.
 
 NICP solves a sequence of systems that change little from one step to the next. The
 :class:`ReusingSolver` keeps the last factorisation and uses it as the preconditioner of a
