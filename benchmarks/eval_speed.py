@@ -61,13 +61,17 @@ def build_inputs(work: Path, realy_data: Path, n: int, density: int, seed: int) 
     rng = np.random.default_rng(seed)
     for topo in TOPOLOGIES[1:]:
         out = work / f"pred_{topo}"
-        if out.is_dir() and len(list(out.glob("*.obj"))) == n:
-            continue
-        mean = read_obj(realy_data / f"{topo}.obj")
-        for sid in range(1, n + 1):  # the topology's mean shape in a random frame
-            move = Similarity(float(rng.uniform(0.5, 2.0)), random_rotation(rng), rng.uniform(-50, 50, 3))
-            write_obj(out / f"{sid}.obj", mean.copy(move.apply(mean.vertices)))
+        if not (out.is_dir() and len(list(out.glob("*.obj"))) == n):
+            write_mean_shapes(out, realy_data / f"{topo}.obj", n, rng)
     return bench
+
+
+def write_mean_shapes(out: Path, mean_obj: Path, n: int, rng) -> None:
+    """Predictions ``out/1.obj .. n.obj``: the topology's mean shape, each in a random frame."""
+    mean = read_obj(mean_obj)
+    for sid in range(1, n + 1):
+        move = Similarity(float(rng.uniform(0.5, 2.0)), random_rotation(rng), rng.uniform(-50, 50, 3))
+        write_obj(out / f"{sid}.obj", mean.copy(move.apply(mean.vertices)))
 
 
 def time_subject(bench: Path, pred_dir: Path, sid: int, topology, backend, pool=None) -> dict:
@@ -149,10 +153,7 @@ def large(args) -> int:
     bench = build_inputs(work, args.realy_data, 1, 4, args.seed)
     pred_dir = work / "pred_mean"  # the HIFI3D mean face in a random frame, as the issue measured
     if not (pred_dir / "1.obj").is_file():
-        rng = np.random.default_rng(args.seed)
-        mean = read_obj(args.realy_data / "HIFI3D.obj")
-        move = Similarity(float(rng.uniform(0.5, 2.0)), random_rotation(rng), rng.uniform(-50, 50, 3))
-        write_obj(pred_dir / "1.obj", mean.copy(move.apply(mean.vertices)))
+        write_mean_shapes(pred_dir, args.realy_data / "HIFI3D.obj", 1, np.random.default_rng(args.seed))
     results = {"machine": machine_info(("numpy", "scipy", "libigl", "cholespy", "cvxopt", "pymetis")),
                "case": f"1 subject, HIFI3D template, density 4, seed {args.seed}; HIFI3D mean-face prediction"}
     for label, procs in (("one_process", 1), ("both_cores", 2), ("three_processes", 3)):
@@ -175,9 +176,8 @@ def large(args) -> int:
     if why:
         print(f"official: skipped: {why}")
     else:
-        pred1 = pred_dir
-        off = co.run_official("HIFI3D", bench, pred1, args.official_root, args.official_python, work / "official",
-                              {"1": pc.subject_fingerprint(bench, pred1 / "1.obj", "1")}, reuse=False)
+        off = co.run_official("HIFI3D", bench, pred_dir, args.official_root, args.official_python, work / "official",
+                              {"1": pc.subject_fingerprint(bench, pred_dir / "1.obj", "1")}, reuse=False)
         results["official"] = off
         ours = results["one_process"]["errors_mm"]
         rel = max(abs(ours[r] - off["errors_mm"]["1"][r]) / off["errors_mm"]["1"][r] for r in REGIONS)

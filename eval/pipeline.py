@@ -135,12 +135,6 @@ class RegionFiles(dict):
         self[name] = mesh
         return mesh
 
-    def size_hint(self, name: str) -> int:
-        """The region's vertex count when read, its file size in bytes otherwise (a proxy for its cost)."""
-        if name in self.keys():
-            return 40 * self[name].vertices.shape[0]
-        return os.stat(self.paths[name]).st_size
-
     def __reduce__(self):  # sent without the regions read so far
         return (RegionFiles, (self.paths, self.protocol, self.subject))
 
@@ -428,17 +422,38 @@ def _evaluate_region(task: _RegionTask, query_all: SurfaceQuery | None = None) -
         deformed_region=deformed.vertices, correspondences=corr.points, scan_region=region)
 
 
+#: bytes of a scan region's OBJ per vertex (its "v" row and about two "f" rows), to rank unread regions
+_OBJ_BYTES_PER_VERTEX = 80
+
+
+def _region_vertices(task: _RegionTask) -> int:
+    """The task's region's vertex count; estimated from its file's size when it is not read yet."""
+    if task.name in task.regions.keys():
+        return task.regions[task.name].vertices.shape[0]
+    try:
+        return os.stat(task.regions.paths[task.name]).st_size // _OBJ_BYTES_PER_VERTEX
+    except OSError:  # gone since it was checked: the read reports it, in one line
+        return 0
+
+
 def _single_threaded(queries_too: bool = True):
     """One BLAS thread (the numbers then do not depend on the threads: BLAS kernels round by their
     partition) and, while several processes share the cores, single-threaded nearest-point queries
-    (their answers are the same on any number of threads)."""
+    (their answers are the same on any number of threads). Returns what ``_restore`` takes."""
     from threadpoolctl import threadpool_limits
 
     from realy_build.core import geometry
 
     limit = threadpool_limits(limits=1)
-    geometry.set_query_threads(1 if queries_too else -1)
-    return limit
+    return limit, geometry.set_query_threads(1 if queries_too else -1)
+
+
+def _restore(saved) -> None:
+    from realy_build.core import geometry
+
+    limit, query_threads = saved
+    limit.restore_original_limits()
+    geometry.set_query_threads(query_threads)
 
 
 def _init_region_process(parent_pid: int) -> None:
@@ -467,11 +482,7 @@ class RegionPool:
                                          initializer=_init_region_process, initargs=(os.getpid(),))
 
     def evaluate(self, tasks: list[_RegionTask], query_all: SurfaceQuery | None = None) -> dict[str, RegionResult]:
-        def size(t: _RegionTask) -> int:
-            r = t.regions
-            return r.size_hint(t.name) if isinstance(r, RegionFiles) else 40 * r[t.name].vertices.shape[0]
-
-        order = sorted(tasks, key=lambda t: -size(t))  # largest first
+        order = sorted(tasks, key=lambda t: -_region_vertices(t))  # largest first
         futures = {t.name: self._pool.submit(_evaluate_region, t) for t in order[1:]}
         results = {}
         try:
@@ -508,14 +519,11 @@ def evaluate_subject(pred_vertices: np.ndarray, topology: Topology, gt: GroundTr
     """Run gICP, rICP and bICP for one prediction against one subject's ground truth; with a
     :class:`RegionPool`, the regions run in its processes. The numbers are the same bit for bit
     either way: every region runs with one BLAS thread (which is also faster here)."""
-    from realy_build.core import geometry
-
-    limit = _single_threaded(queries_too=pool is not None)
+    saved = _single_threaded(queries_too=pool is not None)
     try:
         return _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend, pool)
     finally:
-        limit.restore_original_limits()
-        geometry.set_query_threads(-1)
+        _restore(saved)
 
 
 def _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, subject, regions, backend,
@@ -541,8 +549,10 @@ def _evaluate_subject(pred_vertices, topology, gt, protocol, pred_keypoints, sub
     kp_g = G.apply(kp_pred)
     bicp_faces = faces if topology.mask_faces is None else faces[topology.mask_faces]
     result = SubjectResult(subject=subject or str(gt.subject_id), subject_id=gt.subject_id, gicp_transform=G)
-    def regions_of(name: str) -> dict:  # what a task carries: the lazy files, or its own region only
-        return gt.regions if isinstance(gt.regions, RegionFiles) else {name: gt.regions[name]}
+    def regions_of(name: str) -> dict:  # what a task carries: its region if it is read, else the files
+        if isinstance(gt.regions, RegionFiles) and name not in gt.regions.keys():
+            return gt.regions  # read where the task runs
+        return {name: gt.regions[name]}
 
     tasks = [_RegionTask(name, regions_of(name), Vg, faces, bicp_faces, kp_g, kp_gt, gt.mm_per_unit, protocol,
                          backend) for name in regions]

@@ -79,11 +79,12 @@ class SurfaceQuery:
 _QUERY_THREADS = -1
 
 
-def set_query_threads(n: int) -> None:
+def set_query_threads(n: int) -> int:
     """Threads for nearest-point queries in this process (-1: all cores); a process that is one of
-    several sharing the cores sets 1."""
+    several sharing the cores sets 1. Returns the previous setting."""
     global _QUERY_THREADS
-    _QUERY_THREADS = int(n)
+    previous, _QUERY_THREADS = _QUERY_THREADS, int(n)
+    return previous
 
 
 class PointQuery:

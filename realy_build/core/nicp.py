@@ -108,7 +108,6 @@ class _FixedPattern:
         L = sp.csr_matrix((np.r_[L.data, np.zeros(n)], (np.r_[L.row, idx], np.r_[L.col, idx])), shape=(n, n))
         L.sum_duplicates()
         L.sort_indices()
-        self.n = n
         lrow = np.repeat(np.arange(n), np.diff(L.indptr))
         lcol = L.indices
         # row 4i+a: the off-diagonal entries (4j+a) of L's row i, then the full block 4i..4i+3, in
@@ -131,14 +130,13 @@ class _FixedPattern:
         diag = L.diagonal()
         self._diag_val = diag
         blk = indptr[4 * np.arange(n)[:, None] + a] + n_left[:, None]  # (n, 4): start of the block in row 4i+a
-        self._blk_pos = (blk[:, :, None] + a[None, None, :])  # (n, 4, 4)
+        blk_pos = blk[:, :, None] + a[None, None, :]  # (n, 4, 4)
         indices = np.empty(indptr[-1], dtype=np.int32)
         indices[self._off_pos] = 4 * ocol[:, None] + a
-        indices[self._blk_pos] = (4 * np.arange(n))[:, None, None] + a[None, None, :]
+        indices[blk_pos] = (4 * np.arange(n))[:, None, None] + a[None, None, :]
         self.indptr, self.indices = indptr.astype(np.int32), indices
         self.shape = (4 * n, 4 * n)
-        self._a = a
-        self._blk_flat = self._blk_pos.ravel()
+        self._blk_flat = blk_pos.ravel()
         self._diag_idx = (np.arange(n)[:, None] * 16 + a * 5).ravel()  # (i, a, a) in the flat blocks
         self._stiff: tuple | None = None  # (key, values with the off-diagonal stiffness, block diagonals)
 

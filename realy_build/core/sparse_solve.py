@@ -36,14 +36,11 @@ except ImportError:  # pragma: no cover
 
 # ------------------------------------------------------------------ CHOLMOD, supernodal, by ctypes
 #
-# cholespy's CHOLMOD is simplicial and linked to the reference BLAS: on a 190k-unknown NICP system
-# (a 47k-vertex forehead) it factorises in 3.7 s. The same CHOLMOD, supernodal on a tuned BLAS,
-# takes 0.34-0.56 s, and 0.3-0.5 s again for new values on the same pattern (the symbolic analysis
-# kept), with a 3-column solve in one pass (benchmarks/eval_speed.py, BENCHMARKS.md "Evaluation
-# speed"). cvxopt's wheel ships that library (SuiteSparse 4.4's CHOLMOD and OpenBLAS) but its
-# Python API solves one right-hand side at a time, three passes over the factor; so the library is
-# called here directly, through its documented C API (cholmod_l_analyze_p, cholmod_l_factorize,
-# cholmod_l_solve: SuiteSparse's CHOLMOD User Guide). Without it, cholespy is used as before.
+# cholespy's CHOLMOD is simplicial on the reference BLAS (the figures: the module docstring).
+# cvxopt's wheel ships a supernodal CHOLMOD (SuiteSparse 4.4) with OpenBLAS, but its Python API
+# solves one right-hand side at a time, three passes over the factor; so the library is called here
+# directly, through its documented C API (cholmod_l_analyze_p, cholmod_l_factorize, cholmod_l_solve:
+# SuiteSparse's CHOLMOD User Guide). Without it, cholespy is used as before.
 
 _CHOLMOD_LONG, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 2, 1, 0, 0
 
@@ -192,9 +189,7 @@ class _Symbolic:
                         self._values.ctypes.data, None, -1, _CHOLMOD_LONG, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1)
 
     def same_pattern(self, K: sp.csr_matrix) -> bool:
-        return (K.shape[0] == self.n and K.indptr.shape == self.K_indptr.shape
-                and K.indices.shape == self.K_indices.shape and np.array_equal(K.indptr, self.K_indptr)
-                and np.array_equal(K.indices, self.K_indices))
+        return np.array_equal(K.indptr, self.K_indptr) and np.array_equal(K.indices, self.K_indices)
 
     def factor(self, K: sp.csr_matrix) -> None:
         """Numeric factorisation of K (same pattern); ValueError if K is not positive definite."""
