@@ -171,15 +171,15 @@ PINNED_SYNTH_SHA256 = {
     "metrical_scale.txt": "dcf53fdf678c94e533aacb509503b7984b6bddb8de5a981f7ba710acfe330ead",
     "REALY_HIFI3D_keypoints/1.obj": "d1963ceb182f81d8de8cbdff415d32949b5cab1d372bc3e7748491479c7fce88",
     "REALY_HIFI3D_keypoints/2.obj": "36d5d769afa42124e7211eb8166b1c677444bec62842ada63ec6fb721c88c784",
-    "REALY_scan_region/1/cheek.obj": "3fffd055bb7bbddc68f76c68f111ed6893900b34d260a7cf1bb15bc94cf23169",
-    "REALY_scan_region/1/forehead.obj": "9efca25e45897cdef9fa5144964a9ae058891c47da5a7452fd98d697412b2e46",
-    "REALY_scan_region/1/mouth.obj": "6164d2ad80b23ce189b6b81c1d48d2c702323ad617db7926476668963f3f2420",
-    "REALY_scan_region/1/nose.obj": "427e397120bcaaa99a804989b84c711ee5ddc65d698e62a6069bbb4347495067",
-    "REALY_scan_region/2/nose.obj": "ca10b581748d0d74e96b5c7ac6348d990c6bb8eb742060885848d1f78eefc28e",
+    "REALY_scan_region/1/cheek.obj": "c512c2679a62efba09ff7348955d3181237016feb4b37075732327ef57baec6e",
+    "REALY_scan_region/1/forehead.obj": "88cee1351f04704a341b79397c439673659cea92c2b6f37e411fe5ffb0a60f79",
+    "REALY_scan_region/1/mouth.obj": "317f8ab68ac448d066e0770257023c0194e6bf9f9003126d8c2d887771932561",
+    "REALY_scan_region/1/nose.obj": "0d19eed7d28f6c8031c67e1b409f81a51fb2219f067cc6bd8f3bd5e5185ede24",
+    "REALY_scan_region/2/nose.obj": "ac494765fcd41d9fada2b0f62b4c748bdafcbc3cd1d13be246d6c2a0ba932932",
     "ground_truth/1/scan.obj": "7df7232783e8e904820f3d30160d87d519d902735a2fbef728b92aad2dcbc5ad",
     "ground_truth/1/scan_raw.obj": "ba4d775b1bb32a264604acee38a43d0e0a70d0b07c27dd000d106998bae55545",
     "ground_truth/1/retopo.obj": "01241cedfd175fde6944aef661053b5ec1cd146231c24f8e40e090e22984c744",
-    "ground_truth/1/regions.npz": "97a105aab2f9c2d4d662ac98b8341c8f8229c8340c73182c2949d7b6aa8d0806",
+    "ground_truth/1/regions.npz": "2e58b90bc85103aa649ec47b5c31c343e2f2ac50a0383cb0247de7f89e814e08",
     "template_masks/cheek.txt": "0f5ed333f66da7f1dad06b3331f8a438d729cc3ba58cce84402b2661f00b1f10",
     "template_masks/forehead.txt": "42b9e0d3340e60631d2ce4376e37321be110cc5f9f5851015a0f79304d294925",
     "template_masks/mouth.txt": "ddd2a758f09920b455e1d50508bf9bd54cd1b398f9f6ceaaa05c3c1b71e914bc",
@@ -337,3 +337,42 @@ def test_cli_help_lists_outputs(capsys):
     out = capsys.readouterr().out
     for what in ("REALY_scan_region", "metrical_scale.txt", "regions.npz", "--density", "--predictions"):
         assert what in out
+
+
+@pytest.mark.parametrize("noise_mm, holes", [(0.0, 0), (0.3, 3)])
+def test_the_masks_stage_on_the_true_s_l_cuts_the_generator_s_regions(hifi3d, tmp_path, noise_mm, holes):
+    """One region cut: ``realy-build masks`` given a subject's exact S_L and scan writes the very
+    region files the generator wrote (same vertices, same triangles), with noise and holes too; and the
+    cut is the paper's, with its disk: on the noise-free scan the forehead loses what lies beyond
+    the disk at the nose tip (steps 1-3 alone are the scan faces whose source triangle is a region
+    triangle)."""
+    import contextlib
+    import io
+
+    from realy_build.cli import main
+    from realy_build.core.region_cut import disk_radius
+    from realy_build.synth import SynthOptions, generate_benchmark
+
+    opts = SynthOptions(density=2, noise_mm=noise_mm, holes=holes)
+    generate_benchmark(hifi3d.mesh, hifi3d.keypoint_def, hifi3d.masks, tmp_path / "B", 1, seed=11, options=opts)
+    gt = tmp_path / "B" / "ground_truth" / "1"
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        code = main(["masks", "--scan", str(gt / "scan.obj"), "--retopo", str(gt / "retopo.obj"), "--realy-data",
+                     str(REALY_DATA), "--subject", "1", "--out", str(tmp_path / "H")])
+    assert code == 0
+    with np.load(gt / "regions.npz") as z:
+        for region in REGIONS:
+            mine = np.loadtxt(tmp_path / "H" / "REALY_scan_region" / "1" / f"{region}_vertices.txt", dtype=np.int64)
+            assert np.array_equal(np.sort(z[f"{region}_scan_vertices"]), mine), region
+            a = read_obj(tmp_path / "H" / "REALY_scan_region" / "1" / f"{region}.obj")
+            b = read_obj(tmp_path / "B" / "REALY_scan_region" / "1" / f"{region}.obj")  # (10 decimals, H's 8)
+            assert np.array_equal(a.faces, b.faces) and np.abs(a.vertices - b.vertices).max() < 1e-8
+    if noise_mm == 0 and holes == 0:
+        retopo, scan = read_obj(gt / "retopo.obj"), read_obj(gt / "scan.obj")
+        kp = hifi3d.keypoint_def.evaluate(retopo.vertices, retopo.faces)
+        forehead = read_obj(tmp_path / "B" / "REALY_scan_region" / "1" / "forehead.obj")
+        reach = np.linalg.norm(forehead.vertices - kp[30], axis=1).max()
+        r = disk_radius(kp)
+        assert 0.97 * r < reach <= r  # the forehead reaches the disk's edge, and no farther
+        beyond = np.linalg.norm(scan.vertices - kp[30], axis=1) > r
+        assert beyond.sum() > 100  # the scan goes on past it: the disk did cut

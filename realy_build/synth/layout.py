@@ -22,12 +22,13 @@ from ..core.console import signals_held
 from ..core.errors import InputError, UsageError
 from ..core.face import OUTER_EYE_DISTANCE_MM, OUTER_EYE_KEYPOINTS, mm_per_unit_from_keypoints
 from ..core.fileio import OUTPUT_MARKER, atomic_path, pid_alive, replaceable_problem, staged_outputs, write_text_atomic
-from ..core.geometry import largest_piece, vertex_normals
+from ..core.geometry import vertex_normals
 from ..core.guard import check_number
 from ..core.keypoints import BarycentricKeypoints
 from ..core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR, REGIONS
 from ..core.mesh import Mesh
 from ..core.obj import read_obj, write_obj, write_points_obj
+from ..core.region_cut import transfer
 from ..core.transforms import Similarity, random_pose
 from ..template_masks import face_part, region_vertex_sets
 from .options import (
@@ -78,6 +79,7 @@ class _Prepared:
     region_vertices: dict[str, np.ndarray]
     region_faces: dict[str, np.ndarray]  # bool over template faces
     keypoints: np.ndarray
+    masks: Any  # the template's region masks (core.region_cut cuts every subject's regions with them)
 
 
 def _prepare(template: Mesh, keypoint_def: BarycentricKeypoints, masks, options: SynthOptions) -> _Prepared:
@@ -95,7 +97,7 @@ def _prepare(template: Mesh, keypoint_def: BarycentricKeypoints, masks, options:
     region_faces = {r: _in_set(template.faces, v, template.n_vertices) for r, v in regions.items()}
     sub = build_subdivision(template.faces, face_tri, int(options.density))
     model = build_shape_model(template, keypoints, face_tri, mpu, options.bumps)
-    return _Prepared(face_tri, sub, model, mpu, regions, region_faces, keypoints)
+    return _Prepared(face_tri, sub, model, mpu, regions, region_faces, keypoints, masks)
 
 
 def _subject_rng(seed: int, index: int) -> np.random.Generator:
@@ -175,17 +177,17 @@ def _make_subject(index: int, template: Mesh, keypoint_def: BarycentricKeypoints
     raw = random_pose(rng, options.raw_scale_range, options.raw_translation_mm / ms, scale_law="uniform",
                       translation_law="radial")
 
-    # regions: scan faces whose source triangle lies in the template region, largest piece
+    # regions: the one region cut (core.region_cut, the paper's five steps), on the exact S_L and its
+    # keypoints, as the masks stage cuts a built benchmark with the S_L the wrap estimated
+    try:
+        cut = transfer(scan, retopo, prep.masks, keypoints, sid)
+    except InputError as exc:
+        raise InputError(f"{exc.problem} (holes too large, or the region mask lies outside the scanned face part)",
+                         subject=sid) from None
     regions: dict[str, RegionTruth] = {}
     region_meshes: dict[str, Mesh] = {}
     for name in REGIONS:
-        sel = np.flatnonzero(prep.region_faces[name][face_src])
-        largest = largest_piece(scan_f[sel], scan_v.shape[0])
-        face_mask = np.zeros(scan_f.shape[0], dtype=bool)
-        face_mask[sel[largest]] = True
-        if not face_mask.any():
-            raise InputError(f"region {name!r} has no scan faces (holes too large, or the region mask lies "
-                             "outside the scanned face part)", subject=sid)
+        face_mask = cut.region_faces[name]
         sub_mesh, used = scan.submesh(face_mask)
         region_meshes[name] = sub_mesh
         tri, w = _express_in_faces(template.faces, src[used], bary[used], sub_mesh.faces, face_src[face_mask])

@@ -1,0 +1,163 @@
+"""Which scan vertices belong to each region: the one definition of the region cut.
+
+A scan region is what the paper's five steps (supplementary, "Transferring Keypoints and Region
+Masks") cut out of the scan S_H given S_L (the scan in the template's topology) and the template's
+region masks:
+
+1. :func:`candidates_from_retopo` -- every interior region vertex of S_L -> its closest triangle on
+   S_H; those triangles and their one-ring neighbours are the candidate region;
+2. :func:`add_from_scan` -- the other direction: scan vertices (inside a bounding box around the
+   step-1 candidates) whose closest point on S_L lies on a region face are added;
+3. :func:`remove_cavities` -- scan vertices whose closest point on S_L lies on a cavity
+   pseudo-face (eyeballs, nostrils, mouth cavity) are removed;
+4. :func:`crop_to_disk` -- a ball at the nose tip of radius 0.7 x (outer-eye distance + nose
+   length), the nose length from the nose bridge (iBUG 27) to the lower nose cartilage (iBUG 33);
+5. :func:`largest_component` -- the largest connected piece of the scan faces left.
+
+A region face of S_L is a template face whose three vertices are in the region's vertex set (the
+masks' convention). Keypoints go to S_H by closest point.
+
+Both sides of a comparison call :func:`transfer`: the masks stage with the S_L that the wrap
+estimated, and the synthetic generator (``realy-build synth``) with its exact S_L. A synthetic
+benchmark and one built from its raw scans therefore differ only by what the pipeline estimates
+(S_L and its keypoints), never by the definition. On a synthetic scan (S_L subdivided), steps 1-3
+give exactly the scan faces whose source triangle is a region triangle (IoU 1.0 on the five
+subjects of BENCHMARKS.md, "One region cut"); the disk of step 4 is what REALY adds to that: it cuts
+the top of the forehead and the outer cheeks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InputError
+from .geometry import SurfaceQuery, largest_piece
+from .layout import REGIONS
+from .mesh import Mesh
+
+NOSE_TIP, NOSE_BRIDGE, NOSE_BOTTOM, OUTER_EYES = 30, 27, 33, (36, 45)  # iBUG-68
+DISK_FACTOR = 0.7
+BOX_MARGIN = 0.1  # step 2's bounding box: step 1's box grown by this fraction of its size
+
+
+def _face_neighbours(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Face-vertex incidence (m x n)."""
+    m = faces.shape[0]
+    return sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), faces.ravel())), shape=(m, n_vertices))
+
+
+def candidates_from_retopo(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh,
+                           region_vertices: np.ndarray) -> np.ndarray:
+    """Step 1: scan vertices of the closest scan triangles of the region's S_L vertices and of
+    those triangles' one-ring neighbours (triangles sharing a vertex)."""
+    hit = np.zeros(scan.n_faces, dtype=bool)
+    hit[scan_query.closest(retopo.vertices[region_vertices]).faces] = True
+    inc = _face_neighbours(scan.faces, scan.n_vertices)
+    ring_vertices = np.asarray(inc[hit].sum(axis=0)).ravel() > 0  # vertices of the hit triangles
+    ring_faces = inc @ ring_vertices.astype(np.float64) > 0  # triangles touching them
+    keep = np.zeros(scan.n_vertices, dtype=bool)
+    keep[scan.faces[ring_faces].ravel()] = True
+    return keep
+
+
+def add_from_scan(scan: Mesh, candidates: np.ndarray, retopo: Mesh, distance_to_retopo: np.ndarray,
+                  region_faces: np.ndarray) -> np.ndarray:
+    """Step 2: add the scan vertices inside step 1's (grown) bounding box whose closest point on
+    S_L lies on a region face: no farther from the region's faces than from S_L as a whole (so a
+    point on an edge between a region face and an outside face counts as inside)."""
+    if not candidates.any() or not region_faces.any():
+        return candidates.copy()
+    pts = scan.vertices[candidates]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = (hi - lo) * BOX_MARGIN
+    box = np.flatnonzero(((scan.vertices >= lo - pad) & (scan.vertices <= hi + pad)).all(axis=1))
+    d_region = SurfaceQuery(retopo.vertices, retopo.faces[region_faces]).closest(scan.vertices[box]).distances
+    tol = 1e-9 * float(np.linalg.norm(hi - lo))
+    out = candidates.copy()
+    out[box[d_region <= distance_to_retopo[box] + tol]] = True
+    return out
+
+
+def remove_cavities(keep: np.ndarray, nearest_on_retopo: np.ndarray, cavity_faces: np.ndarray) -> np.ndarray:
+    """Step 3: drop scan vertices whose closest point on S_L lies on a cavity pseudo-face."""
+    return keep & ~cavity_faces[nearest_on_retopo]
+
+
+def disk_radius(keypoints: np.ndarray) -> float:
+    """0.7 x (outer-eye distance + nose length), from S_L's iBUG-68 keypoints."""
+    eye = np.linalg.norm(keypoints[OUTER_EYES[0]] - keypoints[OUTER_EYES[1]])
+    nose = np.linalg.norm(keypoints[NOSE_BRIDGE] - keypoints[NOSE_BOTTOM])
+    return float(DISK_FACTOR * (eye + nose))
+
+
+def crop_to_disk(scan: Mesh, keep: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """Step 4: keep what lies within the radius of the nose tip."""
+    return keep & (np.linalg.norm(scan.vertices - keypoints[NOSE_TIP], axis=1) <= disk_radius(keypoints))
+
+
+def largest_component(scan: Mesh, keep: np.ndarray) -> np.ndarray:
+    """Step 5: the scan faces with all three vertices kept, largest connected piece (boolean over
+    the scan's faces)."""
+    faces_in = keep[scan.faces].all(axis=1)
+    if not faces_in.any():
+        return faces_in
+    return largest_piece(scan.faces, scan.n_vertices, faces_in)
+
+
+def interior_vertices(retopo: Mesh, region_faces: np.ndarray) -> np.ndarray:
+    """The region's vertices on S_L whose every face is a region face. Step 1 starts from these:
+    a vertex on the region's border also belongs to outside faces, and its closest scan triangle
+    plus one ring would reach a ring of scan triangles past the border; step 2 fills the region
+    up to its border from the scan's side."""
+    inc = _face_neighbours(retopo.faces, retopo.n_vertices).T.tocsr()  # vertex x face
+    total = np.asarray(inc.sum(axis=1)).ravel()
+    inside = inc @ region_faces.astype(np.float64)
+    return np.flatnonzero((total > 0) & (inside == total))
+
+
+@dataclass
+class Transfer:
+    region_faces: dict[str, np.ndarray]  # boolean over the scan's faces
+    region_vertices: dict[str, np.ndarray]  # sorted scan vertex indices
+    keypoints: np.ndarray  # on the scan surface
+    steps: dict[str, dict[str, int]]  # per region, vertex counts after each step
+
+
+def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subject: str | None = None) -> Transfer:
+    """The five steps for every region, and the keypoints by closest point."""
+    if retopo.n_vertices != int(masks.n_vertices):
+        raise InputError(f"S_L has {retopo.n_vertices} vertices but the template masks are for {masks.n_vertices}",
+                         retopo.path, subject)
+    if retopo_keypoints.shape[0] < 68:
+        raise InputError("the region disk needs iBUG-68 keypoints on S_L", retopo.path, subject)
+    if scan.n_vertices < 3 or scan.n_faces == 0:
+        raise InputError(f"the scan has {scan.n_vertices} vertices and {scan.n_faces} faces: no surface to cut "
+                         "regions from", scan.path, subject)
+    for mesh, what in ((scan, "the scan"), (retopo, "S_L")):
+        if not np.isfinite(mesh.vertices).all():
+            raise InputError(f"{what} has non-finite vertex coordinates", mesh.path, subject)
+    scan_query = SurfaceQuery(scan.vertices, scan.faces)
+    on_retopo = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices)
+    nearest = on_retopo.faces
+    cavity = np.zeros(retopo.n_faces, dtype=bool)
+    for name in masks.cavities:
+        cavity |= masks.region_faces(name)
+    faces, verts, steps = {}, {}, {}
+    for name in REGIONS:
+        rv = interior_vertices(retopo, masks.region_faces(name))
+        s1 = candidates_from_retopo(scan, scan_query, retopo, rv)
+        s2 = add_from_scan(scan, s1, retopo, on_retopo.distances, masks.region_faces(name))
+        s3 = remove_cavities(s2, nearest, cavity)
+        s4 = crop_to_disk(scan, s3, retopo_keypoints)
+        f5 = largest_component(scan, s4)
+        if not f5.any():
+            raise InputError(f"region {name!r} is empty on the scan (is S_L aligned with it?)", scan.path, subject)
+        faces[name] = f5
+        verts[name] = np.unique(scan.faces[f5].ravel())
+        steps[name] = {"candidates": int(s1.sum()), "added_from_scan": int(s2.sum()), "without_cavities": int(s3.sum()),
+                       "in_disk": int(s4.sum()), "largest_component": int(verts[name].size)}
+    keypoints = scan_query.closest(retopo_keypoints).points
+    return Transfer(faces, verts, keypoints, steps)
