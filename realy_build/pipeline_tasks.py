@@ -48,7 +48,7 @@ STAGES = ("align", "wrap", "masks", "render")
 #: what each stage reads besides the subject's scan: the stage folders its key includes
 UPSTREAM = {"align": (), "wrap": ("align",), "masks": ("align", "wrap"), "render": ("align",)}
 #: bumped when a stage's code changes what it writes: older outputs are then out of date
-STAGE_VERSION = {"align": 1, "wrap": 2, "masks": 1, "render": 1}
+STAGE_VERSION = {"align": 1, "wrap": 3, "masks": 1, "render": 1}
 STAMP = "stamp.json"
 
 #: the paper keeps subjects whose wrap error is below this (mm): above it a subject is flagged
@@ -256,6 +256,13 @@ class WorkerState:
             self.inputs[key] = (inputs, facial)
         return self.inputs[key]
 
+    def prior(self, options: PipelineOptions):
+        """The template's deformation prior for the wrap's shape-prior fit (made once per worker, ~4 s)."""
+        from .wrap import make_prior
+
+        inputs, facial = self.template(options)
+        return make_prior(inputs.mesh, facial, inputs.mm_per_unit)
+
     def detector(self, name: str):
         """The landmark detector ``name``, made once per worker (MediaPipe builds its graphs per detector)."""
         from .landmarks import get_detector
@@ -442,7 +449,8 @@ def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
                         stages=stages)
     warnings = []
     result = wrap(scan, inputs.mesh, None, targets.points[use], landmarks[use], facial, wopts, subject=subject.id,
-                  landmarks_path=adir / "alignment.json", warn=warnings.append)
+                  landmarks_path=adir / "alignment.json", warn=warnings.append, prior=state.prior(options),
+                  template_mm_per_unit=inputs.mm_per_unit)
     result.report["template"] = inputs.name
     result.report["landmarks"] = {"source": "the alignment's detected landmarks (alignment.json)",
                                   "used": int(use.sum()), "dropped_by_alignment": dropped}

@@ -255,7 +255,9 @@ def transfer_keypoints(mesh: Mesh, mesh_path, realy_data, options: KeypointOptio
     use = targets.use.copy()
     use[list(detector.brows)] = False  # (see the module's docstring, step 3)
     stages = tuple(NicpStage(**{**asdict(s), "landmark_weight": WRAP_LANDMARK_WEIGHT}) for s in WRAP_STAGES)
-    wopts = WrapOptions(mm_per_unit=aligned_res.mm_per_unit, prewarp_smoothing=WRAP_PREWARP_SMOOTHING, stages=stages)
+    # (without the shape-prior fit: the figures of BENCHMARKS.md "Keypoints for any topology" were measured so)
+    wopts = WrapOptions(mm_per_unit=aligned_res.mm_per_unit, prewarp_smoothing=WRAP_PREWARP_SMOOTHING, stages=stages,
+                        shape_prior=False)
     wres = wrap(aligned_sub, hifi.mesh, None, targets.points[use], points[use], facial, wopts, subject=subject,
                 landmarks_path=mesh_path, warn=lambda m: log.debug("%s: wrap: %s", subject, m))
     wrapped = wres.retopo

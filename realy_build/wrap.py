@@ -23,12 +23,20 @@ spikes from noisy scan areas are removed by Laplacian editing. Here:
    disagree by more than ``reject_normal_deg``, or when the closest point lies on a scan triangle
    that touches the scan's boundary (holes and the scan's rim would otherwise pull the template
    over the edge). Template keypoints are pulled to the scan's landmarks, with a decaying weight.
-2. **Spike removal** (:func:`remove_spikes`): a vertex is a spike when its Laplacian coordinate
+2. **Tangential placement** (:mod:`realy_build.core.shape_prior`): the NICP result starts a fit
+   of the whole template under a smooth deformation prior (a low-rank Gaussian process on its
+   displacement), point-to-plane, landmarks left out unless ``prior_landmark_sd_mm`` is set. The
+   distance term cannot see sliding, the landmarks are the detector's 1-1.5 mm noise; the prior
+   decides where along the surface each vertex lies, for the whole face at once. On synthetic
+   raw scans the scan keypoints go from 0.49 mm median (1.46 mm at the 95th percentile) to 0.05
+   (0.34) mm (BENCHMARKS.md, "Keypoints on the scan"). Its posterior gives every keypoint an
+   uncertainty (:attr:`WrapResult.fit`).
+3. **Spike removal** (:func:`remove_spikes`): a vertex is a spike when its Laplacian coordinate
    (offset from the mean of its neighbours) differs from the template's by more than
    ``spike_threshold`` mean edge lengths; spikes and ``spike_rings`` rings around them are
    re-solved by Laplacian editing (their Laplacian coordinates set to the template's, every
    other vertex fixed). The report says how many vertices moved.
-3. **Wrap error** (supplementary, "Quality of REALY"): distances from the scan's vertices in the
+4. **Wrap error** (supplementary, "Quality of REALY"): distances from the scan's vertices in the
    facial region (those whose closest point on S_L lies on a facial-region face, two rings or
    more inside its border) to S_L, in mm.
    ``wrap_error_mm`` is their mean (the paper's benchmark: 0.047-0.108 mm, mean 0.070 mm; it
@@ -52,6 +60,7 @@ from .core.errors import InputError
 from .core.geometry import SurfaceQuery, boundary_vertices, grow_rings, vertex_adjacency, vertex_normals
 from .core.mesh import Mesh
 from .core.nicp import NicpStage, nicp
+from .core.shape_prior import DeformationPrior, FitOptions, PriorOptions, SurfaceFit, fit_surface
 from .core.sparse_solve import solve_spd
 
 # Stiffness from stiff to supple (Amberg et al.: alpha from large to small), for a mesh normalised to
@@ -95,6 +104,12 @@ class WrapOptions:
     prewarp_smoothing: float = 3e-3
     denoise_landmarks: bool = True
     landmark_projection_mm: float = 3.0
+    # the fit under the smooth deformation prior after NICP (core.shape_prior), with the
+    # landmarks at this error (mm, per axis) or without them (None: the geometry alone)
+    shape_prior: bool = True
+    prior: PriorOptions = PriorOptions()
+    prior_fit: FitOptions = FitOptions()
+    prior_landmark_sd_mm: float | None = None
 
     def check(self) -> WrapOptions:
         """The options when every number is usable (type, finite, in range); else a one-line
@@ -107,6 +122,10 @@ class WrapOptions:
         check_number(self.spike_rings, "spike_rings", minimum=0, maximum=100, integer=True)
         check_number(self.prewarp_smoothing, "prewarp_smoothing", minimum=0.0)
         check_number(self.landmark_projection_mm, "landmark_projection_mm", minimum=0.0)
+        if self.prior_landmark_sd_mm is not None:
+            check_number(self.prior_landmark_sd_mm, "prior_landmark_sd_mm", minimum=0.0, min_open=True)
+        self.prior.check()
+        self.prior_fit.check()
         if not self.stages:
             from .core.errors import UsageError
 
@@ -118,6 +137,54 @@ class WrapOptions:
 class WrapResult:
     retopo: Mesh
     report: dict = field(default_factory=dict)
+    fit: SurfaceFit | None = None  # the shape-prior fit (its posterior: keypoint uncertainties), when it ran
+
+
+def facial_vertices(template: Mesh, facial_faces: np.ndarray) -> np.ndarray:
+    """The template vertices of the facial region (the faces the wrap fits), sorted."""
+    return np.unique(template.faces[np.asarray(facial_faces, dtype=bool)].ravel())
+
+
+#: the priors made in this process, newest last (a batch wraps many scans onto one template)
+_PRIORS: list[tuple[str, DeformationPrior]] = []
+_PRIORS_KEPT = 2
+
+
+def make_prior(template: Mesh, facial_faces: np.ndarray, template_mm_per_unit: float,
+               options: PriorOptions | None = None) -> DeformationPrior:
+    """The template's deformation prior on its facial region (~4 s for HIFI3D); the last two made
+    in this process are kept and returned again for the same template, region and options."""
+    import hashlib
+
+    options = options or PriorOptions()
+    support = facial_vertices(template, facial_faces)
+    h = hashlib.sha256()
+    for a in (template.vertices.astype(np.float64), support, np.float64(template_mm_per_unit)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr(options).encode())
+    key = h.hexdigest()
+    for k, prior in _PRIORS:
+        if k == key:
+            return prior
+    prior = DeformationPrior(template.vertices, support, template_mm_per_unit, options)
+    _PRIORS.append((key, prior))
+    del _PRIORS[:-_PRIORS_KEPT]
+    return prior
+
+
+def keypoint_uncertainty_mm(result: WrapResult, template: Mesh, keypoint_def) -> np.ndarray | None:
+    """Per keypoint, the standard deviation (mm) of its position along the surface under the
+    shape-prior fit's posterior: the square root of the trace of its covariance without the part
+    along the normal (the surface pins that one). None when the fit did not run."""
+    if result.fit is None or keypoint_def is None or not hasattr(keypoint_def, "triangles"):
+        return None
+    cov = result.fit.point_covariance(template.faces, keypoint_def.triangles, keypoint_def.weights)
+    v = result.retopo.vertices
+    tri = v[template.faces[keypoint_def.triangles]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    along_normal = np.einsum("ki,kij,kj->k", n, cov, n)
+    return np.sqrt(np.maximum(np.trace(cov, axis1=1, axis2=2) - along_normal, 0.0))
 
 
 def _landmark_vertices(template: Mesh, keypoint_def, keypoints: np.ndarray) -> np.ndarray:
@@ -240,9 +307,12 @@ def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: 
 
 def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: np.ndarray,
          scan_landmarks: np.ndarray, facial_faces: np.ndarray, options: WrapOptions = WrapOptions(), *,
-         subject: str | None = None, landmarks_path=None, warn=None) -> WrapResult:
+         subject: str | None = None, landmarks_path=None, warn=None, prior: DeformationPrior | None = None,
+         template_mm_per_unit: float | None = None) -> WrapResult:
     """Deform ``template`` onto ``scan`` (both in the aligned frame); ``facial_faces`` (boolean
-    over the template's faces) is the region fitted to the scan."""
+    over the template's faces) is the region fitted to the scan. ``prior``: the template's
+    :func:`make_prior` (made here when the options ask for the shape-prior fit and none is given,
+    with ``template_mm_per_unit``, default the scan's)."""
     warn = warn or (lambda msg: log.warning("subject %s: %s", subject, msg))
     t0 = time.perf_counter()
     options.check()
@@ -311,7 +381,24 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     res = nicp(tv, template.faces, target, list(options.stages), landmark_indices=lmk_vertices, landmark_targets=lm,
                reject_factor=np.inf, reject_min_distance=np.inf, incremental=False, correspondence_filter=keep,
                solve_increment=True)
-    fitted = res.vertices * size + centre
+    fit = None
+    fitted_n = res.vertices
+    if options.shape_prior:
+        if prior is None:
+            prior = make_prior(template, facial_faces, template_mm_per_unit or options.mm_per_unit, options.prior)
+        landmark_rows = landmark_targets = None
+        if options.prior_landmark_sd_mm is not None:
+            landmark_rows, landmark_targets = prior.rows(lmk_vertices), lm
+        fit_options = options.prior_fit
+        if options.prior_landmark_sd_mm is not None:
+            from dataclasses import replace
+
+            fit_options = replace(fit_options, landmark_sd_mm=options.prior_landmark_sd_mm)
+        fit = fit_surface(prior, template.faces, res.vertices, facial_vertices(template, facial_faces), target.query,
+                          vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
+                          landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped)
+        fitted_n = fit.vertices
+    fitted = fitted_n * size + centre
     cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
                                     options.spike_rings)
     retopo = template.copy(cleaned)
@@ -334,11 +421,17 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         "nicp": {"steps": res.steps, "factorizations": res.n_factorizations, "cg_iterations": res.n_cg_iterations,
                  "mean_residual_per_step_mm": residuals,
                  "correspondences_per_step": counts, "stages": [asdict(s) for s in options.stages]},
+        "shape_prior": None if fit is None else {
+            "iterations": fit.iterations, "converged": fit.converged, "residual_mm": fit.residual_mm,
+            "noise_mm": fit.noise_mm, "correspondences": fit.correspondences, "fitted_points": fit.fitted_points,
+            "last_step_mm": fit.last_step_mm, "rank": prior.rank, "variance_kept": prior.variance_fraction,
+            "prior": asdict(options.prior), "fit": asdict(options.prior_fit),
+            "landmark_sd_mm": options.prior_landmark_sd_mm},
         "spike_removal": spikes, "flipped_scan_normals": bool(flipped), "scan_components": n_comp,
         "facial_template_vertices": int(facial_v.sum()), "mm_per_unit": options.mm_per_unit,
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    return WrapResult(retopo, report)
+    return WrapResult(retopo, report, fit)
 
 
 def check_scan(scan: Mesh, subject: str | None = None) -> None:
