@@ -37,7 +37,7 @@ LAYERS: dict[str, int | str] = {
         "face", "console", "guard", "scales", "maskfiles", "colormap")},
     "realy_build.render_config": FILES,
     "realy_build.rendering.plan": FILES,
-    **{f"realy_build.core.{m}": CORE for m in ("geometry", "nicp", "sparse_solve", "figure", "region_cut")},
+    **{f"realy_build.core.{m}": CORE for m in ("geometry", "nicp", "sparse_solve", "figure", "region_cut", "shape_prior")},
     **{f"realy_build.{m}": INPUTS for m in ("data", "template_masks", "landmarks")},
     "realy_build.rendering": INPUTS,
     "realy_build.rendering.scene": INPUTS,
