@@ -39,7 +39,14 @@ from realy_build.core.mesh import Mesh
 from realy_build.core.obj import read_obj, write_obj
 from realy_build.core.scales import read_scales
 
-from .pipeline import Topology, evaluate_subject, load_ground_truth, load_topology, resolve_topology_paths
+from .pipeline import (
+    Topology,
+    coverage_note,
+    evaluate_subject,
+    load_ground_truth,
+    load_topology,
+    resolve_topology_paths,
+)
 from .protocol import PROTOCOLS, REGIONS
 from .report import SubjectRecord, format_summary, write_error_map, write_reports
 
@@ -371,7 +378,8 @@ def _evaluate(stem: str, path: Path, sid: int | None, t0: float) -> SubjectRecor
                    "ricp_p2h_mm": x.ricp_p2h_mm, "ricp_iterations": x.ricp_iterations,
                    "nicp_steps": x.nicp_steps, "n_scan_vertices": int(x.vertex_error_mm.size)}
                for r, x in res.regions.items()}
-    return SubjectRecord(stem, sid, "ok", errors_mm=res.errors_mm, details=details,
+    return SubjectRecord(stem, sid, "ok", message=coverage_note(args["REALY_scan_region"], sid),
+                         errors_mm=res.errors_mm, details=details,
                          seconds=time.perf_counter() - t0, mm_per_unit=gt.mm_per_unit,
                          vertex_errors_mm={r: x.vertex_error_mm.astype(np.float32) for r, x in res.regions.items()})
 
@@ -460,6 +468,9 @@ def run(args: argparse.Namespace) -> int:
                 save.rmdir()
         raise
     sys.stdout.write(format_summary(summary, args.protocol))
+    for r in records:
+        if r.status == "ok" and r.message:
+            print(f"{PROG}: subject {r.subject}: {r.message}", file=sys.stderr)
     failed = [r for r in records if r.status != "ok"]
     for r in failed:
         print(f"realy-eval: failed: {r.message}", file=sys.stderr)

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import numbers
 import os
 import time
@@ -213,6 +214,24 @@ def load_ground_truth(subject_id: int, keypoints_root: str | Path, region_root: 
         for name in REGIONS:
             regions[name]  # noqa: B018 - read now
     return GroundTruth(subject_id, gt, regions, scale)
+
+
+def coverage_note(region_root: str | Path, subject_id: int) -> str:
+    """The note on a subject built from a partial scan: ``partial scan: forehead 62 %, ... of the
+    template's region covered`` from ``REALY_scan_region/<id>/transfer.json`` (written by
+    ``realy-build masks`` and ``realy-build run``), or "" (a full scan, or a benchmark without that file)."""
+    from realy_build.core.region_cut import partial_line
+
+    path = Path(region_root) / str(subject_id) / "transfer.json"
+    try:
+        if not path.is_file() or path.stat().st_size > 1 << 20:
+            return ""
+        coverage = json.loads(path.read_text(encoding="utf-8")).get("coverage")
+        if not isinstance(coverage, dict):
+            return ""
+        return partial_line({str(k): float(v) for k, v in coverage.items()})
+    except (OSError, ValueError, TypeError, AttributeError):
+        return ""
 
 
 def read_obj_points(path: Path, subject: str | None) -> np.ndarray:

@@ -39,7 +39,7 @@ class SubjectRecord:
     subject: str
     subject_id: int | None
     status: str  # "ok" or "failed"
-    message: str = ""
+    message: str = ""  # why it failed, or a note on an evaluated subject (a partial scan)
     errors_mm: dict[str, float] = field(default_factory=dict)
     details: dict[str, dict] = field(default_factory=dict)  # per region: gICP/rICP errors, iterations
     seconds: float = 0.0
@@ -214,6 +214,10 @@ def write_reports(save: Path, records: list[SubjectRecord], protocol: str, meta:
     failed = [r for r in records if r.status != "ok"]
     if failed:
         text += f"failed ({len(failed)}):\n" + "".join(f"  {r.message}\n" for r in failed)
+    noted = [r for r in records if r.status == "ok" and r.message]
+    if noted:
+        text += f"notes ({len(noted)}):\n" + "".join(f"  subject {r.subject}: {r.message}\n" for r in noted)
+    summary["notes"] = {r.subject: r.message for r in noted}
     write_text_atomic(save / "summary.txt", text)
     write_text_atomic(save / "summary.json", json.dumps(summary, indent=1) + "\n")
     if plots:

@@ -17,6 +17,7 @@ failure as one line naming the subject and file, with the traceback in a log fil
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import time
@@ -481,7 +482,10 @@ whose closest S_L point lies in the region; minus the cavity pseudo-faces; a dis
   REALY_HIFI3D_keypoints/<id>.obj                 the template keypoints, on the scan
   REALY_scan_region/<id>/{nose,mouth,forehead,cheek}.obj
   REALY_scan_region/<id>/<region>_vertices.txt, <region>_faces.txt   0-based scan indices
-  REALY_scan_region/<id>/transfer.json            vertex counts after each step
+  REALY_scan_region/<id>/transfer.json            vertex counts after each step, and per region the
+                                                  fraction of its template area the scan covers
+A scan that covers less than 95 % of a region is written with a warning naming the regions (a
+partial scan; realy-build run refuses it without --allow-partial).
 A subject's files are replaced only when an earlier run of this command wrote them (a hidden
 .realy-output file in REALY_scan_region/<id>/ says so); those of a real benchmark are left alone.
 """
@@ -498,7 +502,7 @@ def add_masks_arguments(p: argparse.ArgumentParser) -> None:
 def run_masks(args: argparse.Namespace) -> int:
     from .core.mesh import read_mesh
     from .data import load_template_inputs
-    from .masks import SUBJECT_NAME_RESERVE, check_subject_outputs, transfer, write_subject
+    from .masks import SUBJECT_NAME_RESERVE, check_subject_outputs, partial_line, transfer, write_subject
 
     subject = guard.check_id(args.subject, "--subject", reserve=SUBJECT_NAME_RESERVE)
     guard.check_input_file(args.scan, "scan", subject)
@@ -521,6 +525,8 @@ def run_masks(args: argparse.Namespace) -> int:
         write_subject(out, subject, scan, result)
     counts = ", ".join(f"{r} {v.size}" for r, v in result.region_vertices.items())
     print(f"masks {subject}: {counts} scan vertices -> {args.out}")
+    if partial_line(result.coverage):
+        logging.getLogger("realy_build").warning("subject %s: %s", subject, partial_line(result.coverage))
     return EXIT_OK
 
 

@@ -25,9 +25,10 @@ from .core.guard import check_id
 from .core.layout import KEYPOINT_DIR, REGION_DIR, REGIONS
 from .core.mesh import Mesh
 from .core.obj import write_obj, write_points_obj
-from .core.region_cut import NOSE_TIP, Transfer, disk_radius, transfer
+from .core.region_cut import MIN_REGION_COVERAGE, NOSE_TIP, Transfer, disk_radius, partial_line, transfer
 
-__all__ = ["MASKS_OWNER", "NOSE_TIP", "Transfer", "check_subject_outputs", "disk_radius", "transfer", "write_subject"]
+__all__ = ["MASKS_OWNER", "MIN_REGION_COVERAGE", "NOSE_TIP", "Transfer", "check_subject_outputs", "disk_radius",
+           "partial_line", "transfer", "write_subject"]
 
 #: The command whose earlier output a subject's layout files may replace (the region folder's marker).
 MASKS_OWNER = "realy-build masks"
@@ -62,7 +63,8 @@ def check_subject_outputs(root: str | Path, subject: str) -> None:
                          "another subject id", keypoints)
 
 
-def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precision: int = 8) -> dict:
+def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precision: int = 8,
+                  keypoint_source: str = "S_L, by closest point on the scan") -> dict:
     """The REALY layout for one subject: ``REALY_HIFI3D_keypoints/<id>.obj``,
     ``REALY_scan_region/<id>/<region>.obj`` and, beside them, ``<region>_vertices.txt`` and
     ``<region>_faces.txt`` (0-based indices into the scan). The region folder is written in a
@@ -77,8 +79,12 @@ def write_subject(root: Path, subject: str, scan: Mesh, result: Transfer, precis
             write_text_atomic(stage / f"{name}_vertices.txt", "\n".join(map(str, result.region_vertices[name])) + "\n")
             write_text_atomic(stage / f"{name}_faces.txt",
                               "\n".join(map(str, np.flatnonzero(result.region_faces[name]))) + "\n")
-        write_text_atomic(stage / "transfer.json", json.dumps({"subject": subject, "steps": result.steps,
-                                                               "index_base": 0, "made_by": provenance()},
-                                                              indent=1) + "\n")
+        partial = result.partial_regions()
+        write_text_atomic(stage / "transfer.json", json.dumps({
+            "subject": subject, "steps": result.steps, "index_base": 0, "keypoints": keypoint_source,
+            "coverage": result.coverage, "partial": bool(partial), "partial_regions": partial,
+            "coverage_note": f"per region, the fraction of its template area (inside the nose-tip disk) that the "
+                             f"scan covers; below {MIN_REGION_COVERAGE:g} the scan is partial there",
+            "made_by": provenance()}, indent=1) + "\n")
     write_points_obj(keypoints, result.keypoints)  # after the marked region folder: a rerun may replace it
     return result.steps

@@ -159,6 +159,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a render config key, e.g. --render-set cycles.samples=8 (repeatable)")
     p.add_argument("--seed", type=guard.number_type(integer=True, minimum=0), default=0,
                    help="render seed (views and lights), 0 or more (default: %(default)s)")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="build scans that cover less than 95 %% of a region's template area (one side of a face, a "
+                        "cut-off chin); without it they fail with the covered fractions. Their regions are "
+                        "flagged in the report, and realy-eval names them")
     p.add_argument("--force", action="store_true", help="redo every stage, up to date or not")
     p.add_argument("--no-dask", action="store_true",
                    help="run the tasks in this process one after another, without Dask (for debugging; the "
@@ -457,7 +461,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
         template_digest=_template_digest(args), detector=args.detector, shaded=args.shaded,
         render_config=str(args.config), render_overrides=tuple(args.render_set),
         render_digest=json.dumps(cfg, sort_keys=True, default=str) if cfg is not None else "", seed=args.seed,
-        force=args.force)
+        force=args.force, allow_partial=bool(getattr(args, "allow_partial", False)))
     stages = tuple(args.stages)
 
     subjects: list[Subject] = []
@@ -560,6 +564,9 @@ def build_summary(options, rows, subjects, results, early_fail, stages, totals, 
     """The run's summary (report/summary.json): per subject its status, measurements and flags."""
     from datetime import UTC, datetime
 
+    from .core.region_cut import MIN_REGION_COVERAGE
+    from .wrap import CHECK_THRESHOLD_MM
+
     bench = Path(options.bench)
     out = []
     in_run = {s.id for s in subjects}
@@ -568,7 +575,8 @@ def build_summary(options, rows, subjects, results, early_fail, stages, totals, 
     for row in sorted(rows, key=lambda r: int(r["id"])):
         sid = row["id"]
         entry = {"id": sid, "scan": row["scan"], "status": "missing", "error": None, "failed_stage": None,
-                 "alignment": None, "wrap": None, "flags": [], "images": {}, "seconds": {}, "ran": []}
+                 "alignment": None, "wrap": None, "keypoints": None, "coverage": None, "flags": [], "images": {},
+                 "seconds": {}, "ran": []}
         if sid in early_fail:
             entry.update(status="failed", error=early_fail[sid], failed_stage="input")
         elif sid in in_run:
@@ -603,6 +611,23 @@ def build_summary(options, rows, subjects, results, early_fail, stages, totals, 
                 if n_lm and dropped > DROPPED_LANDMARKS * n_lm:
                     entry["flags"].append(f"dropped landmarks: {dropped} of {n_lm} not used by the wrap (rejected "
                                           "by the alignment's fit, or on a hole's edge)")
+            m = outs.get("masks")
+            refined = m is not None and m.status != "failed" and bool(m.info.get("refined"))
+            if w is not None and w.status != "failed" and w.info.get("keypoint_uncertainty_mm") is not None:
+                check = [] if refined else list(w.info.get("check_keypoints") or [])
+                entry["keypoints"] = {"uncertainty_mm": w.info["keypoint_uncertainty_mm"], "check": check,
+                                      "check_threshold_mm": CHECK_THRESHOLD_MM, "refined": refined}
+                if check:
+                    entry["flags"].append(f"check keypoints {', '.join(map(str, check))} in Blender (uncertainty "
+                                          f"above {CHECK_THRESHOLD_MM:g} mm)")
+            elif refined:
+                entry["keypoints"] = {"uncertainty_mm": None, "check": [], "refined": True}
+            if refined:
+                entry["flags"].append("keypoints refined by hand (refined/" + sid + ".obj)")
+            if m is not None and m.status != "failed":
+                entry["coverage"] = m.info.get("coverage")
+                if m.info.get("partial"):
+                    entry["flags"].append(m.info["partial"])
             work = bench / "work" / sid
             entry["images"] = {"frontal": str(work / "align" / "frontal.png"),
                                "heatmap": str(work / "wrap" / "wrap_heatmap.png"),
@@ -617,6 +642,7 @@ def build_summary(options, rows, subjects, results, early_fail, stages, totals, 
             "counts": counts, "stages": stage_counts, "tasks_run": totals, "seconds": round(seconds, 2),
             "workers": None if args.scheduler else args.workers, "scheduler": args.scheduler,
             "thresholds": {"wrap_error_mm": WRAP_FLAG_MM, "paper_wrap_error_mm": list(PAPER_WRAP_MM),
+                           "keypoint_check_mm": CHECK_THRESHOLD_MM, "region_coverage": MIN_REGION_COVERAGE,
                            "min_inlier_fraction": FEW_INLIERS,
                            "dropped_landmark_fraction": DROPPED_LANDMARKS},
             "subjects": out}

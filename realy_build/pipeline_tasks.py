@@ -48,8 +48,14 @@ STAGES = ("align", "wrap", "masks", "render")
 #: what each stage reads besides the subject's scan: the stage folders its key includes
 UPSTREAM = {"align": (), "wrap": ("align",), "masks": ("align", "wrap"), "render": ("align",)}
 #: bumped when a stage's code changes what it writes: older outputs are then out of date
-STAGE_VERSION = {"align": 1, "wrap": 3, "masks": 1, "render": 1}
+STAGE_VERSION = {"align": 1, "wrap": 3, "masks": 2, "render": 1}
 STAMP = "stamp.json"
+#: work/<id>/wrap/: the keypoints' uncertainty (wrap.KeypointUncertainty as JSON)
+UNCERTAINTY_FILE = "keypoint_uncertainty.json"
+#: BENCH/refined/<id>.obj: a subject's 85 keypoints refined by hand (the add-on's "Save Refinement"),
+#: in the benchmark's (aligned) frame; when it is there, the masks stage publishes it instead of the
+#: keypoints carried from S_L (its content is part of the masks stage's key)
+REFINED_DIR = "refined"
 
 #: the paper keeps subjects whose wrap error is below this (mm): above it a subject is flagged
 WRAP_FLAG_MM = 0.2
@@ -67,6 +73,12 @@ DROPPED_LANDMARKS = 0.3
 #: 0.1 / smoothing 30 -26..+1 % and +9..+47 %.
 WRAP_LANDMARK_WEIGHT = 0.3
 WRAP_PREWARP_SMOOTHING = 3.0
+#: the landmarks' error (mm) in the wrap's shape-prior fit of a textured scan; a shaded one is fitted
+#: by its geometry alone. A detector on a shaded render sees shape only, and its landmarks are 1-1.5 mm
+#: off with a bias the geometry does not have (with them, 5 synthetic subjects' keypoints went from
+#: 0.05 to 0.18 mm median); on a real textured face the eyes, brows and lips are drawn by the texture
+#: that annotators follow and the geometry does not show (james: eye corners 5.8 -> 2.5-3.8 mm)
+TEXTURED_LANDMARK_SD_MM = 1.5
 #: a scan whose second connected piece has this fraction of the largest one's triangles or more is refused
 SECOND_PIECE_FRACTION = 0.1
 
@@ -89,6 +101,7 @@ class PipelineOptions:
     render_digest: str = ""  # hash of the resolved render config
     seed: int = 0
     force: bool = False
+    allow_partial: bool = False  # build scans that cover only part of a region (flagged)
 
 
 @dataclass(frozen=True)
@@ -196,11 +209,20 @@ def stage_key(stage: str, options: PipelineOptions, subject: Subject, upstream: 
         extra = {"template": options.template_digest, "detector": options.detector, "shaded": options.shaded,
                  "resolution": options.resolution, "scan_mm_per_unit": subject.scan_mm_per_unit,
                  "landmarks": subject.landmarks_digest}
-    elif stage in ("wrap", "masks"):
+    elif stage == "wrap":
         extra = {"template": options.template_digest, "shaded": options.shaded}
+    elif stage == "masks":
+        refined = refined_keypoints_path(options, subject.id)
+        extra = {"template": options.template_digest, "shaded": options.shaded, "allow_partial": options.allow_partial,
+                 "refined_keypoints": file_digest(refined) if refined.is_file() else None}
     else:
         extra = {"render": options.render_digest, "seed": options.seed}
     return _digest({**common, **extra})
+
+
+def refined_keypoints_path(options: PipelineOptions, sid: str) -> Path:
+    """Where a subject's keypoints refined by hand are read from (:data:`REFINED_DIR`)."""
+    return Path(options.bench) / REFINED_DIR / f"{sid}.obj"
 
 
 def read_stamp(folder: Path) -> dict | None:
@@ -425,17 +447,33 @@ def _align(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
             "mm_per_unit": doc["mm_per_unit"], "scale": doc["scale"], "start": doc["start"]["kind"]}
 
 
-def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
+@dataclass
+class WrapInputs:
+    """What the wrap of one subject starts from: the aligned scan, its alignment, and the landmarks
+    with the template points they pull (:func:`wrap_inputs`)."""
+
+    scan: object  # the aligned scan (Mesh)
+    alignment: dict  # alignment.json
+    sources: np.ndarray  # template points, one per used landmark
+    landmarks: np.ndarray  # the scan's landmarks (aligned frame)
+    use: np.ndarray  # which of the detector's points are used
+    dropped: int  # landmarks the alignment's fit rejected
+    n_targets: int  # the detector's points that could be used (its silhouette points are not)
+    options: object  # WrapOptions
+
+
+def wrap_inputs(options: PipelineOptions, subject_id: str) -> WrapInputs:
+    """The wrap's inputs for ``subject_id`` from its alignment, with the run's wrap settings."""
     from .align import AlignSettings, template_targets
     from .core.mesh import read_mesh
     from .core.nicp import NicpStage
-    from .wrap import WRAP_STAGES, WrapOptions, plot_wrap_heatmap, wrap, write_wrap_outputs
+    from .wrap import WRAP_STAGES, WrapOptions
 
     state = worker_state()
-    inputs, facial = state.template(options)
-    adir = stage_dir(options, subject, "align")
+    inputs, _ = state.template(options)
+    adir = stage_dir(options, subject_id, "align")
     doc = json.loads((adir / "alignment.json").read_text(encoding="utf-8"))
-    scan = read_mesh(adir / "aligned.obj", subject.id)
+    scan = read_mesh(adir / "aligned.obj", subject_id)
     settings = AlignSettings(detector=options.detector, shaded=options.shaded, resolution=options.resolution)
     detector = state.detector(options.detector)
     targets = template_targets(inputs.template, detector, settings, None, None, lambda m: None)
@@ -446,41 +484,91 @@ def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
         use[list(detector.brows)] = False
     stages = tuple(NicpStage(**{**asdict(s), "landmark_weight": WRAP_LANDMARK_WEIGHT}) for s in WRAP_STAGES)
     wopts = WrapOptions(mm_per_unit=float(doc["mm_per_unit"]), prewarp_smoothing=WRAP_PREWARP_SMOOTHING,
-                        stages=stages)
+                        stages=stages, prior_landmark_sd_mm=None if options.shaded else TEXTURED_LANDMARK_SD_MM)
+    return WrapInputs(scan, doc, targets.points[use], landmarks[use], use, dropped, int(targets.use.sum()), wopts)
+
+
+def evaluated_keypoints() -> tuple[int, ...]:
+    """The keypoints REALY's evaluation uses (gICP's and every region's rICP set): the ones a
+    builder is asked to check."""
+    from realy_eval.protocol import RICP_KEYPOINTS, SEVEN_KEYPOINTS
+
+    return tuple(sorted(set(SEVEN_KEYPOINTS).union(*RICP_KEYPOINTS.values())))
+
+
+def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
+    from . import provenance
+    from .core.fileio import write_text_atomic
+    from .wrap import keypoint_uncertainty, plot_wrap_heatmap, wrap, write_wrap_outputs
+
+    state = worker_state()
+    inputs, facial = state.template(options)
+    w = wrap_inputs(options, subject.id)
     warnings = []
-    result = wrap(scan, inputs.mesh, None, targets.points[use], landmarks[use], facial, wopts, subject=subject.id,
+    adir = stage_dir(options, subject, "align")
+    result = wrap(w.scan, inputs.mesh, None, w.sources, w.landmarks, facial, w.options, subject=subject.id,
                   landmarks_path=adir / "alignment.json", warn=warnings.append, prior=state.prior(options),
                   template_mm_per_unit=inputs.mm_per_unit)
     result.report["template"] = inputs.name
     result.report["landmarks"] = {"source": "the alignment's detected landmarks (alignment.json)",
-                                  "used": int(use.sum()), "dropped_by_alignment": dropped}
+                                  "used": int(w.use.sum()), "dropped_by_alignment": w.dropped}
     write_wrap_outputs(result, folder)
+    unc = keypoint_uncertainty(result, inputs.mesh, inputs.keypoint_def, w.options.mm_per_unit,
+                               candidates=[k for k in evaluated_keypoints() if k < len(inputs.keypoint_def)])
+    if unc is not None:
+        write_text_atomic(folder / UNCERTAINTY_FILE, json.dumps({"subject": subject.id, **unc.to_json(),
+                                                                 "made_by": provenance()}, indent=1) + "\n")
     keypoints = inputs.keypoint_def.evaluate(result.retopo.vertices, result.retopo.faces)
-    plot_wrap_heatmap(scan, result.retopo, facial, keypoints, wopts.mm_per_unit, folder / "wrap_heatmap.png",
+    plot_wrap_heatmap(w.scan, result.retopo, facial, keypoints, w.options.mm_per_unit, folder / "wrap_heatmap.png",
                       title=f"subject {subject.id}: ")
     r = result.report
     # landmarks the wrap could not use: rejected by the alignment's fit, or dropped by the wrap (on the
     # edge of a hole or of the scan, too far from it)
-    n_wrap = int(r["landmark_error_mm"].get("n", use.sum()))
+    n_lm = w.n_targets
+    n_wrap = int(r["landmark_error_mm"].get("n", w.use.sum()))
     return {"wrap_error_mm": r["wrap_error_mm"], "median_mm": r["median_mm"], "p95_mm": r["p95_mm"],
             "landmark_error_mm": r["landmark_error_mm"]["mean"], "flagged": bool(r["flagged"]),
-            "landmarks": int(targets.use.sum()), "landmarks_used": n_wrap,
-            "landmarks_dropped": int(targets.use.sum()) - n_wrap, "warnings": warnings[:5]}
+            "landmarks": n_lm, "landmarks_used": n_wrap,
+            "landmarks_dropped": n_lm - n_wrap, "warnings": warnings[:5],
+            "keypoint_uncertainty_mm": None if unc is None else np.round(unc.uncertainty_mm, 4).tolist(),
+            "check_keypoints": None if unc is None else [int(k) for k in unc.check]}
 
 
 def _masks(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
+    from .core.errors import InputError
+    from .core.guard import check_input_file
+    from .core.keypoints import read_points
     from .core.mesh import read_mesh
-    from .masks import transfer, write_subject
+    from .masks import partial_line, transfer, write_subject
     from .pipeline_report import plot_scan_regions
 
     inputs, _ = worker_state().template(options)
-    scan = read_mesh(stage_dir(options, subject, "align") / "aligned.obj", subject.id)
+    adir = stage_dir(options, subject, "align")
+    scan = read_mesh(adir / "aligned.obj", subject.id)
     retopo = read_mesh(stage_dir(options, subject, "wrap") / "retopo.obj", subject.id)
+    mm = float(json.loads((adir / "alignment.json").read_text(encoding="utf-8"))["mm_per_unit"])
     result = transfer(scan, retopo, inputs.masks, inputs.keypoint_def.evaluate(retopo.vertices, retopo.faces),
-                      subject.id)
-    write_subject(folder, subject.id, scan, result)
+                      subject.id, mm)
+    partial = partial_line(result.coverage)
+    if partial and not options.allow_partial:
+        raise InputError(f"{partial}: REALY compares whole regions; build it anyway with --allow-partial (the "
+                         "benchmark and realy-eval then name the regions it covers only in part)", subject.scan,
+                         subject.id)
+    source = "S_L (the wrap), by closest point on the scan"
+    refined = refined_keypoints_path(options, subject.id)
+    if refined.is_file():
+        check_input_file(refined, "refined keypoints", subject.id)
+        points = read_points(refined, subject.id)
+        if points.shape != result.keypoints.shape or not np.isfinite(points).all():
+            raise InputError(f"refined keypoints: {points.shape[0]} finite rows of x y z expected "
+                             f"{result.keypoints.shape[0]}", refined, subject.id)
+        result.keypoints = points
+        source = f"refined by hand: {REFINED_DIR}/{subject.id}.obj in the benchmark (sha256 {file_digest(refined)})"
+    write_subject(folder, subject.id, scan, result, keypoint_source=source)
     plot_scan_regions(scan.vertices, scan.faces, result.region_faces, result.keypoints, folder / "regions.png")
-    return {"region_vertices": {r: int(v.size) for r, v in result.region_vertices.items()}}
+    return {"region_vertices": {r: int(v.size) for r, v in result.region_vertices.items()},
+            "coverage": {r: round(c, 4) for r, c in result.coverage.items()}, "partial": partial or None,
+            "refined": refined.is_file()}
 
 
 def _render(options: PipelineOptions, subject: Subject, folder: Path) -> dict:

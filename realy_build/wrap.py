@@ -138,6 +138,7 @@ class WrapResult:
     retopo: Mesh
     report: dict = field(default_factory=dict)
     fit: SurfaceFit | None = None  # the shape-prior fit (its posterior: keypoint uncertainties), when it ran
+    nicp_vertices: np.ndarray | None = None  # S_L after the landmark-guided NICP, before the shape-prior fit
 
 
 def facial_vertices(template: Mesh, facial_faces: np.ndarray) -> np.ndarray:
@@ -172,11 +173,48 @@ def make_prior(template: Mesh, facial_faces: np.ndarray, template_mm_per_unit: f
     return prior
 
 
-def keypoint_uncertainty_mm(result: WrapResult, template: Mesh, keypoint_def) -> np.ndarray | None:
-    """Per keypoint, the standard deviation (mm) of its position along the surface under the
-    shape-prior fit's posterior: the square root of the trace of its covariance without the part
-    along the normal (the surface pins that one). None when the fit did not run."""
-    if result.fit is None or keypoint_def is None or not hasattr(keypoint_def, "triangles"):
+#: The keypoint uncertainty (:func:`keypoint_uncertainty`): the posterior standard deviation scaled
+#: by this (the prior's amplitudes allow more sliding than the fit leaves: on 5 synthetic subjects
+#: the posterior's RMS is 6 times the keypoints' RMS error) ...
+POSTERIOR_SCALE = 0.2
+#: ... combined with this fraction of the distance between the keypoint of the landmark-guided
+#: NICP and of the shape-prior fit (two estimates, one led by the detector, one by the geometry:
+#: where they disagree, the model does not explain the scan, as at a real scan's eyes)
+DISAGREEMENT_SCALE = 0.25
+#: keypoints whose uncertainty exceeds this are listed for a check by hand (mm)
+CHECK_THRESHOLD_MM = 0.3
+
+
+@dataclass
+class KeypointUncertainty:
+    """Per keypoint, in mm: ``uncertainty`` = sqrt((POSTERIOR_SCALE * posterior_sd)**2 +
+    (DISAGREEMENT_SCALE * disagreement)**2); ``check`` the keypoints above CHECK_THRESHOLD_MM."""
+
+    uncertainty_mm: np.ndarray
+    posterior_sd_mm: np.ndarray  # along the surface, under the shape-prior fit's posterior
+    disagreement_mm: np.ndarray  # |landmark-guided NICP keypoint - shape-prior keypoint|
+    check: np.ndarray  # keypoint indices, largest uncertainty first
+    threshold_mm: float = CHECK_THRESHOLD_MM
+
+    def to_json(self) -> dict:
+        return {"uncertainty_mm": np.round(self.uncertainty_mm, 4).tolist(),
+                "posterior_sd_mm": np.round(self.posterior_sd_mm, 4).tolist(),
+                "disagreement_mm": np.round(self.disagreement_mm, 4).tolist(),
+                "check": [int(k) for k in self.check], "threshold_mm": self.threshold_mm,
+                "definition": f"uncertainty = sqrt(({POSTERIOR_SCALE} * posterior_sd)^2 + ({DISAGREEMENT_SCALE} * "
+                              "disagreement)^2): posterior_sd is the keypoint's standard deviation along the "
+                              "surface under the wrap's shape-prior fit, disagreement the distance between its "
+                              "positions after the landmark-guided NICP and after the shape-prior fit; keypoints "
+                              f"above {CHECK_THRESHOLD_MM} mm are listed in 'check' (largest first)",
+                "index_base": 0}
+
+
+def keypoint_uncertainty(result: WrapResult, template: Mesh, keypoint_def, mm_per_unit: float,
+                         candidates=None) -> KeypointUncertainty | None:
+    """The uncertainty of each of ``keypoint_def``'s keypoints on S_L (:class:`KeypointUncertainty`);
+    ``candidates``: the keypoints that may be listed for a check (default all). None when the
+    shape-prior fit did not run."""
+    if result.fit is None or result.nicp_vertices is None or keypoint_def is None:
         return None
     cov = result.fit.point_covariance(template.faces, keypoint_def.triangles, keypoint_def.weights)
     v = result.retopo.vertices
@@ -184,7 +222,15 @@ def keypoint_uncertainty_mm(result: WrapResult, template: Mesh, keypoint_def) ->
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     along_normal = np.einsum("ki,kij,kj->k", n, cov, n)
-    return np.sqrt(np.maximum(np.trace(cov, axis1=1, axis2=2) - along_normal, 0.0))
+    sd = np.sqrt(np.maximum(np.trace(cov, axis1=1, axis2=2) - along_normal, 0.0))
+    before = keypoint_def.evaluate(result.nicp_vertices, template.faces)
+    after = keypoint_def.evaluate(v, template.faces)
+    dis = np.linalg.norm(before - after, axis=1) * mm_per_unit
+    u = np.sqrt((POSTERIOR_SCALE * sd) ** 2 + (DISAGREEMENT_SCALE * dis) ** 2)
+    allowed = np.zeros(u.size, dtype=bool)
+    allowed[np.arange(u.size) if candidates is None else np.asarray(list(candidates), dtype=np.int64)] = True
+    over = np.flatnonzero((u > CHECK_THRESHOLD_MM) & allowed)
+    return KeypointUncertainty(u, sd, dis, over[np.argsort(-u[over], kind="stable")])
 
 
 def _landmark_vertices(template: Mesh, keypoint_def, keypoints: np.ndarray) -> np.ndarray:
@@ -431,7 +477,7 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
         "facial_template_vertices": int(facial_v.sum()), "mm_per_unit": options.mm_per_unit,
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    return WrapResult(retopo, report, fit)
+    return WrapResult(retopo, report, fit, res.vertices * size + centre if fit is not None else None)
 
 
 def check_scan(scan: Mesh, subject: str | None = None) -> None:

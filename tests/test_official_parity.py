@@ -6,14 +6,14 @@ predictions = perturbed S_L in a random frame, ``make_sample_predictions(kind="p
 It is regenerated here and evaluated with our realy protocol; every per-region error must be
 within 1 % (relative) of the official one.
 
-OFFICIAL comes from ``.venv/bin/python benchmarks/compare_official.py`` run on 2026-12-14 against
+OFFICIAL comes from ``.venv/bin/python benchmarks/compare_official.py`` run on 2026-12-22 against
 the official code github czh-98/REALY at commit 3f13e9adcac8cbcfd4ac7db23e2c7c4f63174e8a
 (main.py and utils/*.py byte-identical to that commit), numbers as written in its REALY_error.txt.
 
-The synthetic case depends on the project's generators (realy_build/synth.py and the region masks
-of realy_build/template_masks.py). INPUT_SHA256 pins the exact bytes the official code was run on;
-if they change, the official numbers no longer apply and the test fails with a message saying so:
-rerun compare_official.py and update OFFICIAL and INPUT_SHA256 (see
+The synthetic case depends on the project's generators (realy_build/synth/, the region masks of
+realy_build/template_masks.py and the region cut of realy_build/core/region_cut.py). INPUT_SHA256
+pins the exact bytes the official code was run on; if they change, the official numbers no longer
+apply and the test fails with a message saying so: rerun compare_official.py and update OFFICIAL and INPUT_SHA256 (see
 /tmp/realy_compare/compare.json: runs.HIFI3D.official.errors_mm and runs.HIFI3D.fingerprints).
 """
 
@@ -36,16 +36,17 @@ pytestmark = [
     pytest.mark.slow,  # ~20 s: synthesis of 2 subjects (~4 s) + their evaluation (~16 s)
 ]
 
-# Official REALY (czh-98/REALY @ 3f13e9a) per-region errors in mm, from compare_official.py on 2026-12-14
-# (re-measured after the synthetic mouth variation was raised: `compare_official.py -n 2 --topologies HIFI3D`).
+# Official REALY (czh-98/REALY @ 3f13e9a) per-region errors in mm, from compare_official.py on 2026-12-22
+# (re-measured after the generator took the masks stage's region cut, issue 25:
+# `compare_official.py -n 2 --topologies HIFI3D`; ours agreed to 0.0024 %).
 OFFICIAL = {
-    "1": {"nose": 0.459133, "mouth": 0.9492596, "forehead": 0.2834011, "cheek": 0.469683},
-    "2": {"nose": 0.4795338, "mouth": 0.4360978, "forehead": 0.1931008, "cheek": 0.323056},
+    "1": {"nose": 0.459133, "mouth": 0.9492598, "forehead": 0.25403, "cheek": 0.4664873},
+    "2": {"nose": 0.4795335, "mouth": 0.4360978, "forehead": 0.1974854, "cheek": 0.3079919},
 }
 # SHA-256 of each subject's inputs (keypoints, 4 regions, metrical scale, prediction), parity_case.subject_fingerprint.
 INPUT_SHA256 = {
-    "1": "0bf2dc06c1b742752679b41491208a236c3720b617d2f9d021560d1bee5277e2",
-    "2": "74966b5584eaac359b864fa93b43a37c556b91159bb9d42a6e41e69adaf6136b",
+    "1": "76774f980f544885c4d194e9623305b953bf777f49cf275713f3b5cc01f70bde",
+    "2": "e85f1ab2742bc6ac3326a68249b65cfc0477cced345082caa6f1d0d3f93fe162",
 }
 
 

@@ -118,16 +118,66 @@ def interior_vertices(retopo: Mesh, region_faces: np.ndarray) -> np.ndarray:
     return np.flatnonzero((total > 0) & (inside == total))
 
 
+#: a region is covered where the scan lies within this distance of S_L (mm), away from the scan's rim
+COVERAGE_DISTANCE_MM = 2.0
+#: a scan covering less of a region's template area than this is partial (one side of a face, a
+#: cut-off chin): a benchmark takes it only when told to (``realy-build run --allow-partial``)
+MIN_REGION_COVERAGE = 0.95
+
+
 @dataclass
 class Transfer:
     region_faces: dict[str, np.ndarray]  # boolean over the scan's faces
     region_vertices: dict[str, np.ndarray]  # sorted scan vertex indices
     keypoints: np.ndarray  # on the scan surface
     steps: dict[str, dict[str, int]]  # per region, vertex counts after each step
+    coverage: dict[str, float] | None = None  # per region, the fraction of its template area the scan covers
+
+    def partial_regions(self, minimum: float = MIN_REGION_COVERAGE) -> dict[str, float]:
+        """The regions the scan covers less than ``minimum`` of (their covered fractions)."""
+        return {r: c for r, c in (self.coverage or {}).items() if c < minimum}
 
 
-def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subject: str | None = None) -> Transfer:
-    """The five steps for every region, and the keypoints by closest point."""
+def partial_line(coverage: dict[str, float], minimum: float = MIN_REGION_COVERAGE) -> str:
+    """``partial scan: forehead 62 %, cheek 51 % of the template's region covered`` (the regions below
+    ``minimum``), or "" when none is."""
+    low = [f"{r} {100 * c:.0f} %" for r, c in coverage.items() if c < minimum]
+    return f"partial scan: {', '.join(low)} of the template's region covered" if low else ""
+
+
+def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, retopo_keypoints: np.ndarray,
+                    mm_per_unit: float | None = None) -> dict[str, float]:
+    """Per region, the fraction of its area on S_L (inside the disk of step 4, the part REALY
+    compares) under which the scan lies: within :data:`COVERAGE_DISTANCE_MM` of S_L, on a triangle
+    away from the scan's rim and holes. A full face scan covers ~1.0 of every region; one side of a
+    face about half of each. ``mm_per_unit``: of both meshes (default: the outer eye corners of S_L's
+    keypoints taken as 90 mm apart)."""
+    from .face import mm_per_unit_from_keypoints
+    from .geometry import boundary_vertices
+
+    mm = float(mm_per_unit) if mm_per_unit else mm_per_unit_from_keypoints(retopo_keypoints)
+    v, f = retopo.vertices, retopo.faces
+    tri = v[f]
+    centroid = tri.mean(axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    in_disk = np.linalg.norm(centroid - retopo_keypoints[NOSE_TIP], axis=1) <= disk_radius(retopo_keypoints)
+    rim = boundary_vertices(scan.faces, scan.n_vertices)[scan.faces].any(axis=1)
+    out = {}
+    for name in REGIONS:
+        sel = np.flatnonzero(masks.region_faces(name) & in_disk)
+        if sel.size == 0 or area[sel].sum() <= 0:
+            out[name] = 0.0
+            continue
+        cp = scan_query.closest(centroid[sel])
+        covered = (cp.distances * mm <= COVERAGE_DISTANCE_MM) & ~rim[cp.faces]
+        out[name] = float(area[sel][covered].sum() / area[sel].sum())
+    return out
+
+
+def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subject: str | None = None,
+             mm_per_unit: float | None = None) -> Transfer:
+    """The five steps for every region, the keypoints by closest point, and how much of each region
+    the scan covers (:func:`region_coverage`)."""
     if retopo.n_vertices != int(masks.n_vertices):
         raise InputError(f"S_L has {retopo.n_vertices} vertices but the template masks are for {masks.n_vertices}",
                          retopo.path, subject)
@@ -160,4 +210,5 @@ def transfer(scan: Mesh, retopo: Mesh, masks, retopo_keypoints: np.ndarray, subj
         steps[name] = {"candidates": int(s1.sum()), "added_from_scan": int(s2.sum()), "without_cavities": int(s3.sum()),
                        "in_disk": int(s4.sum()), "largest_component": int(verts[name].size)}
     keypoints = scan_query.closest(retopo_keypoints).points
-    return Transfer(faces, verts, keypoints, steps)
+    coverage = region_coverage(scan, scan_query, retopo, masks, retopo_keypoints, mm_per_unit)
+    return Transfer(faces, verts, keypoints, steps, coverage)

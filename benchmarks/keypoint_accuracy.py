@@ -1,0 +1,249 @@
+"""How far a benchmark built from raw scans puts its keypoints from the truth, and how honest the
+reported uncertainty is.
+
+Synthetic part: ``realy-build synth`` (HIFI3D, --subjects, --seed, --density) gives raw scans in
+random frames and scales, untextured, with their exact truth. ``realy-build run --shaded --stages
+align,wrap,masks`` builds a benchmark from them (the shipping pipeline: "after"). From the same
+alignments, in this process, the wrap is run again
+
+* "before": without the shape-prior fit (``WrapOptions(shape_prior=False)``: the wrap of issue 16,
+  the landmark-guided NICP alone);
+* "floor": the shipping wrap, with the detector's points at their exact places on the true S_L
+  (the calibrated MediaPipe points evaluated on the true S_L) instead of where the detector put them.
+
+Errors: the 52 keypoints the evaluation uses (gICP's 7 and every region's rICP set), taken to the
+raw scan's frame, in mm (the raw scan's units times its mm per unit). Uncertainty: the pipeline's
+``work/<id>/wrap/keypoint_uncertainty.json`` against the errors of "after": Spearman's rho over all
+subjects and keypoints, and the share of the error above 0.5 mm (sum of ``error - 0.5`` over the
+keypoints above it) that the keypoints listed for a check hold.
+
+Real part (--james): menpo3d's textured head scan james in a seeded random pose, built textured
+and --shaded (an untextured real scan); its first 68 keypoints against james.ljson's ground-truth
+landmarks: median and worst per group (brows, nose base, eyes, mouth; the jaw and the nose ridge
+left out of the overall median, as annotation conventions differ most there), and the seven gICP
+keypoints, before and after.
+
+Usage:
+  .venv/bin/python benchmarks/keypoint_accuracy.py [--subjects 8] [--seed 1] [--density 2] [--james]
+      [--work /tmp/realy_keypoint_accuracy] [--out results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _machine import machine_info, write_results  # noqa: E402
+
+BIN = ROOT / ".venv" / "bin"
+REALY_DATA = ROOT.parent / "shared" / "anchors" / "realy_data"
+MENPO = ROOT.parent / "shared" / "anchors" / "menpo3d_data"
+GROUPS = {"brows": range(17, 27), "nose base": range(31, 36), "eyes": range(36, 48), "mouth": range(48, 68)}
+GICP = (36, 39, 42, 45, 33, 48, 54)
+REAL_KEPT = [i for i in range(68) if i not in range(0, 17) and i not in range(27, 31)]  # no jaw, no nose ridge
+OVER_MM = 0.5
+
+
+def _run(cmd: list[str]) -> None:
+    r = subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"failed ({r.returncode}): {' '.join(cmd)}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+
+
+def build(scans: Path, bench: Path, units: Path | None, shaded: bool) -> float:
+    t0 = time.perf_counter()
+    cmd = [str(BIN / "realy-build"), "run", "--scans", str(scans), "--realy-data", str(REALY_DATA), "--out", str(bench),
+           "--stages", "align,wrap,masks", "--workers", "2", "--quiet"]
+    if units is not None:
+        cmd += ["--scan-unit-mm", str(units)]
+    if shaded:
+        cmd.append("--shaded")
+    _run(cmd)
+    return time.perf_counter() - t0
+
+
+def to_raw(points: np.ndarray, alignment: dict) -> np.ndarray:
+    """Aligned-frame points back to the raw scan's frame (aligned = s R x + t)."""
+    return ((points - np.array(alignment["t"])) / alignment["scale"]) @ np.array(alignment["R"])
+
+
+def rewrap(options, sid: str, variant: str, exact: np.ndarray | None = None) -> np.ndarray:
+    """The scan keypoints (aligned frame) of the wrap ``variant`` on subject ``sid``'s alignment."""
+    from realy_build.core.geometry import SurfaceQuery
+    from realy_build.pipeline_tasks import worker_state, wrap_inputs
+    from realy_build.wrap import wrap
+
+    state = worker_state()
+    inputs, facial = state.template(options)
+    w = wrap_inputs(options, sid)
+    wopts, landmarks = w.options, w.landmarks
+    if variant == "before":
+        wopts = replace(wopts, shape_prior=False)
+    elif variant == "floor":
+        landmarks = exact[w.use]
+    res = wrap(w.scan, inputs.mesh, None, w.sources, landmarks, facial, wopts, subject=sid, warn=lambda m: None,
+               prior=state.prior(options), template_mm_per_unit=inputs.mm_per_unit)
+    kp = inputs.keypoint_def.evaluate(res.retopo.vertices, res.retopo.faces)
+    return SurfaceQuery(w.scan.vertices, w.scan.faces).closest(kp).points
+
+
+def synthetic(args, work: Path) -> dict:
+    from realy_build.align import AlignSettings, calibrate
+    from realy_build.core.keypoints import read_points
+    from realy_build.core.obj import read_obj
+    from realy_build.pipeline_tasks import PipelineOptions, evaluated_keypoints, worker_state
+
+    truth = work / "truth"
+    if not (truth / "synth.json").is_file():
+        _run([str(BIN / "realy-build"), "synth", "--template", "hifi3d", "--realy-data", str(REALY_DATA), "--out",
+              str(truth), "-n", str(args.subjects), "--seed", str(args.seed), "--density", str(args.density),
+              "--quiet"])
+    scans, units = work / "scans", work / "units.txt"
+    shutil.rmtree(scans, ignore_errors=True)
+    scans.mkdir(parents=True)
+    lines = []
+    for k in range(1, args.subjects + 1):
+        shutil.copy(truth / "ground_truth" / str(k) / "scan_raw.obj", scans / f"s{k:03d}.obj")
+        t = json.loads((truth / "ground_truth" / str(k) / "transform.json").read_text())
+        lines.append(f"s{k:03d} {t['mm_per_unit'] / t['s']!r}")
+    units.write_text("\n".join(lines) + "\n")
+    bench = work / "bench"
+    shutil.rmtree(bench, ignore_errors=True)
+    seconds = build(scans, bench, units, shaded=True)
+
+    options = PipelineOptions(bench=str(bench), realy_data=str(REALY_DATA), shaded=True)
+    state = worker_state()
+    inputs, _ = state.template(options)
+    det = state.detector("mediapipe")
+    calib, _ = calibrate(inputs.template, det, AlignSettings(shaded=True))
+    ev = list(evaluated_keypoints())
+    subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
+    errs = {"before": [], "after": [], "floor": []}
+    unc, checks = [], []
+    for row in subjects:
+        sid = row["id"]
+        k = int(Path(row["scan"]).stem[1:])
+        t = json.loads((truth / "ground_truth" / str(k) / "transform.json").read_text())
+        raw_mm = t["mm_per_unit"] / t["s"]
+        R, tt, s = np.array(t["R"]), np.array(t["t"]), t["s"]
+        gt_raw = s * read_points(truth / "REALY_HIFI3D_keypoints" / f"{k}.obj") @ R.T + tt
+        al = json.loads((bench / "work" / sid / "align" / "alignment.json").read_text())
+        retopo = read_obj(truth / "ground_truth" / str(k) / "retopo.obj")
+        exact_raw = s * calib.evaluate(retopo.vertices, retopo.faces) @ R.T + tt
+        exact_al = al["scale"] * exact_raw @ np.array(al["R"]).T + np.array(al["t"])
+        kps = {"after": read_points(bench / "REALY_HIFI3D_keypoints" / f"{sid}.obj"),
+               "before": rewrap(options, sid, "before"), "floor": rewrap(options, sid, "floor", exact_al)}
+        for name, kp in kps.items():
+            errs[name].append(np.linalg.norm(to_raw(kp, al) - gt_raw, axis=1)[ev] * raw_mm)
+        u = json.loads((bench / "work" / sid / "wrap" / "keypoint_uncertainty.json").read_text())
+        unc.append(np.asarray(u["uncertainty_mm"])[ev])
+        checks.append([ev.index(c) for c in u["check"] if c in ev])
+        print(f"  subject {sid}: median before {np.median(errs['before'][-1]):.3f}, after "
+              f"{np.median(errs['after'][-1]):.3f}, floor {np.median(errs['floor'][-1]):.3f} mm", flush=True)
+    out = {"subjects": len(subjects), "density": args.density, "seed": args.seed, "build_seconds": round(seconds, 1)}
+    for name, e in errs.items():
+        a = np.array(e)
+        out[name] = {"median_mm": float(np.median(a)), "p95_mm": float(np.quantile(a, 0.95)),
+                     "max_mm": float(a.max()), "median_per_subject_mm": np.median(a, axis=1).round(4).tolist(),
+                     "per_keypoint_mean_mm": dict(zip(map(str, ev), a.mean(axis=0).round(4).tolist()))}
+    from scipy.stats import spearmanr
+
+    e, u = np.array(errs["after"]), np.array(unc)
+    listed = np.zeros_like(e, dtype=bool)
+    for i, c in enumerate(checks):
+        listed[i, c] = True
+    over = np.maximum(e - OVER_MM, 0.0)
+    out["uncertainty"] = {
+        "spearman": float(spearmanr(u.ravel(), e.ravel()).correlation),
+        "listed_share_of_error_above_mm": OVER_MM,
+        "listed_share": float(over[listed].sum() / over.sum()) if over.sum() > 0 else None,
+        "keypoints_above": int((e > OVER_MM).sum()), "of_them_listed": int(((e > OVER_MM) & listed).sum()),
+        "listed_per_subject": float(listed.sum(axis=1).mean()),
+        "rms_uncertainty_mm": float(np.sqrt((u ** 2).mean())), "rms_error_mm": float(np.sqrt((e ** 2).mean()))}
+    return out
+
+
+def james(work: Path, seed: int) -> dict:
+    from realy_build.align import write_posed_copy
+    from realy_build.core.keypoints import read_ljson, read_points
+    from realy_build.core.transforms import random_pose
+    from realy_build.pipeline_tasks import PipelineOptions, worker_state
+
+    gt = read_ljson(MENPO / "james.ljson")
+    applied = random_pose(np.random.default_rng([seed, 5]))
+    scans = work / "james_scans"
+    shutil.rmtree(scans, ignore_errors=True)
+    write_posed_copy(MENPO / "james.obj", applied, scans / "james.obj")
+    units = work / "james_units.txt"
+    units.write_text(f"james {1.0 / applied.scale!r}\n")
+    gt_raw = applied.apply(gt)
+    out = {}
+    for kind, shaded in (("textured", False), ("shaded", True)):
+        bench = work / f"james_{kind}"
+        shutil.rmtree(bench, ignore_errors=True)
+        build(scans, bench, units, shaded)
+        al = json.loads((bench / "work" / "1" / "align" / "alignment.json").read_text())
+        options = PipelineOptions(bench=str(bench), realy_data=str(REALY_DATA), shaded=shaded)
+        worker_state().template(options)
+        for when, kp in (("before", rewrap(options, "1", "before")),
+                         ("after", read_points(bench / "REALY_HIFI3D_keypoints" / "1.obj"))):
+            d = np.linalg.norm(to_raw(kp, al)[:68] - gt_raw, axis=1) / applied.scale  # raw units -> mm
+            out[f"{kind} {when}"] = {
+                "median_mm (no jaw, no nose ridge)": float(np.median(d[REAL_KEPT])),
+                **{g: {"median_mm": float(np.median(d[list(r)])), "worst_mm": float(d[list(r)].max()),
+                       "worst_keypoint": int(list(r)[int(np.argmax(d[list(r)]))])} for g, r in GROUPS.items()},
+                "gicp_mm": {str(k): float(d[k]) for k in GICP}}
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--subjects", type=int, default=8)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--density", type=int, default=2)
+    p.add_argument("--james", action="store_true", help="also the real scan james, textured and shaded")
+    p.add_argument("--work", type=Path, default=Path("/tmp/realy_keypoint_accuracy"))
+    p.add_argument("--out", type=Path)
+    args = p.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = {"machine": machine_info(("numpy", "scipy", "bpy", "mediapipe")), "synthetic": synthetic(args, args.work)}
+    if args.james:
+        result["james"] = james(args.work, args.seed)
+    result["seconds"] = round(time.perf_counter() - t0, 1)
+    syn = result["synthetic"]
+    print(f"\nSynthetic raw scans ({syn['subjects']} subjects, density {syn['density']}, seed {syn['seed']}): the 52 "
+          "evaluated keypoints in the raw frame, mm")
+    print("| wrap | median | p95 | max | median per subject |\n|---|---:|---:|---:|---|")
+    for name in ("before", "after", "floor"):
+        r = syn[name]
+        print(f"| {name} | {r['median_mm']:.3f} | {r['p95_mm']:.3f} | {r['max_mm']:.3f} | "
+              f"{', '.join(f'{x:.3f}' for x in r['median_per_subject_mm'])} |")
+    u = syn["uncertainty"]
+    share = "-" if u["listed_share"] is None else f"{100 * u['listed_share']:.0f} %"
+    print(f"\nUncertainty: Spearman {u['spearman']:.3f}; listed keypoints hold {share} of the error above "
+          f"{OVER_MM} mm ({u['of_them_listed']} of the {u['keypoints_above']} keypoints above it); "
+          f"{u['listed_per_subject']:.1f} listed per subject; RMS uncertainty {u['rms_uncertainty_mm']:.3f} mm, "
+          f"RMS error {u['rms_error_mm']:.3f} mm")
+    for name, r in result.get("james", {}).items():
+        groups = ", ".join(f"{g} {r[g]['median_mm']:.2f}/{r[g]['worst_mm']:.2f}" for g in GROUPS)
+        gicp = " ".join(f"{k}:{v:.1f}" for k, v in r["gicp_mm"].items())
+        print(f"james {name}: median {r['median_mm (no jaw, no nose ridge)']:.2f} mm; median/worst {groups}; "
+              f"gICP {gicp}")
+    write_results(args.out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
