@@ -33,12 +33,58 @@ seeded random pose and scale. Written under OUT:
                         REALY_image/ (five views, crops), metrical_scale.txt, subjects.json, work/
                         (every stage's outputs), report/index.html (the quality report)
   topology/             the template as a prediction topology: <name>.obj + <name>.txt (menpo3d)
-  predictions/perturbed S_L plus a smooth ~1.5 mm error, each in a random frame
+  predictions/err0.5, err1.0, err2.0   S_L plus a smooth ~0.5, 1.0, 2.0 mm error, each in a random frame
   predictions/mean      the template itself (a "mean face" method)
-  eval_perturbed/, eval_mean/              realy-eval on benchmark/ (REALY_error.txt, results,
-                                           plots, error maps)
-  eval_truth_perturbed/, eval_truth_mean/  the same predictions on truth/, for comparison
+  eval_<method>/        realy-eval on benchmark/ (REALY_error.txt, results, plots, error maps)
+  eval_truth_<method>/  the same predictions on truth/, for comparison
+The table at the end puts each method's regional means on both side by side, then ranks the
+methods per region on each benchmark and says whether the two rankings agree.
 """
+
+#: The demo's methods: graded in quality, so that a benchmark must rank them (name, what, options of
+#: make_sample_predictions): S_L with a smooth random error of 0.5, 1.0 and 2.0 mm, and the template
+PREDICTION_SETS = (
+    ("err0.5", "S_L plus a smooth ~0.5 mm error", {"kind": "perturbed", "error_mm": 0.5}),
+    ("err1.0", "S_L plus a smooth ~1.0 mm error", {"kind": "perturbed", "error_mm": 1.0}),
+    ("err2.0", "S_L plus a smooth ~2.0 mm error", {"kind": "perturbed", "error_mm": 2.0}),
+    ("mean", "the template (a mean face)", {"kind": "mean"}),
+)
+
+
+def side_by_side(truth: dict[str, dict[str, float]], built: dict[str, dict[str, float]]) -> str:
+    """The demo's table: each method's regional means (mm) on the built benchmark and on the exact
+    truth, the difference where it is outside max(10 %, 0.05 mm), then each region's ranking of the
+    methods on both and whether they agree (Kendall's tau over the pairs the truth separates by
+    more than 10 %)."""
+    from realy_eval.agreement import MIN_RELATIVE_GAP, ranking_agreement, within
+
+    from .core.layout import REGIONS
+
+    cols = (*REGIONS, "all")
+    lines = ["", "== the same predictions on the built benchmark and on the exact truth (mean mm per region; "
+                 "* outside max(10 %, 0.05 mm) of the truth)",
+             f"{'method':10s} {'benchmark':10s} " + " ".join(f"{r:>9s}" for r in cols)]
+    outside = 0
+    for kind in truth:
+        for which, m in (("built", built[kind]), ("truth", truth[kind])):
+            cells = []
+            for r in cols:
+                bad = which == "built" and not within(truth[kind][r], m[r])
+                outside += bad
+                cells.append(f"{m[r]:8.3f}" + ("*" if bad else " "))
+            lines.append(f"{kind:10s} {which:10s} " + " ".join(cells))
+    lines.append(f"\n== ranking of the methods, best first (pairs whose truth means differ by more than "
+                 f"{100 * MIN_RELATIVE_GAP:.0f} % compared)")
+    rankings = ranking_agreement(truth, built, cols)
+    for rk in rankings:
+        verdict = "agree" if rk.agree else f"DISAGREE ({rk.discordant} of {rk.pairs} pairs)"
+        lines.append(f"{rk.region:9s} built: {' < '.join(rk.built_order)}")
+        lines.append(f"{'':9s} truth: {' < '.join(rk.truth_order)}   tau {rk.tau:.2f} over {rk.pairs} pairs: {verdict}")
+    agree = all(rk.agree for rk in rankings)
+    lines.append(f"\nverdict: the built benchmark ranks the methods {'as' if agree else 'NOT as'} the truth does in "
+                 f"every region; {outside} of {len(truth) * len(cols)} means outside max(10 %, 0.05 mm)")
+    return "\n".join(lines) + "\n"
+
 
 #: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
 DEMO_MM_PER_UNIT = 9.71
@@ -184,12 +230,11 @@ def run_demo(args: argparse.Namespace) -> int:
                 return codes["run"]
             benches.insert(0, ("built", bench))
     means = {}
-    for kind in ("perturbed", "mean"):
+    for kind, what, options in PREDICTION_SETS:
         pred_dir = out / "predictions" / kind
-        make_sample_predictions(truths, mesh, pred_dir, kind=kind, seed=args.seed)
+        make_sample_predictions(truths, mesh, pred_dir, seed=args.seed, **options)
         for which, root in benches:
             where = "benchmark built from the raw scans" if which == "built" else "exact truth"
-            what = "S_L plus a smooth ~1.5 mm error" if kind == "perturbed" else "the template (a mean face)"
             print(f"\n== method '{kind}' on the {where}: {what}", flush=True)
             save = out / (f"eval_{kind}" if which == "built" or len(benches) == 1 else f"eval_truth_{kind}")
             eval_args = ["--REALY_HIFI3D_keypoints", str(root / "REALY_HIFI3D_keypoints"),
@@ -203,17 +248,15 @@ def run_demo(args: argparse.Namespace) -> int:
                 means[kind, which] = json.loads((save / "summary.json").read_text())["regions"]
             except (OSError, ValueError, KeyError):
                 pass
-    if len(benches) == 2 and all((k, w) in means for k in ("perturbed", "mean") for w in ("built", "truth")):
-        print("\n== the same predictions on the built benchmark and on the exact truth (mean mm per region)")
-        from .core.layout import REGIONS
+    from .core.layout import REGIONS
 
-        print(f"{'method':10s} {'benchmark':10s} " + " ".join(f"{r:>9s}" for r in (*REGIONS, "all")))
-        for kind in ("perturbed", "mean"):
-            for which in ("built", "truth"):
-                m = means[kind, which]
-                print(f"{kind:10s} {which:10s} " + " ".join(f"{m[r]['mean']:9.3f}" for r in (*REGIONS, "all")))
+    kinds = [k for k, _, _ in PREDICTION_SETS]
+    if len(benches) == 2 and all((k, w) in means for k in kinds for w in ("built", "truth")):
+        print(side_by_side({k: {r: means[k, "truth"][r]["mean"] for r in (*REGIONS, "all")} for k in kinds},
+                           {k: {r: means[k, "built"][r]["mean"] for r in (*REGIONS, "all")} for k in kinds}), end="")
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs under {out}: "
           + ("benchmark/ (the REALY layout built from scans/; report/index.html), " if len(benches) == 2 else "")
-          + "eval_perturbed/ and eval_mean/ (REALY_error.txt, results.json/.csv, summary.txt, per_region_errors.png, "
-            "error_histogram.png, error_maps/), truth/ (the exact ground truth, template_masks.png)")
+          + "eval_<method>/ for the methods " + ", ".join(k for k, _, _ in PREDICTION_SETS)
+          + " (REALY_error.txt, results.json/.csv, summary.txt, per_region_errors.png, error_histogram.png, "
+            "error_maps/), truth/ (the exact ground truth, template_masks.png)")
     return max(codes.values())

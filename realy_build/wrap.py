@@ -174,15 +174,18 @@ def make_prior(template: Mesh, facial_faces: np.ndarray, template_mm_per_unit: f
 
 
 #: The keypoint uncertainty (:func:`keypoint_uncertainty`): the posterior standard deviation scaled
-#: by this (the prior's amplitudes allow more sliding than the fit leaves: on 5 synthetic subjects
-#: the posterior's RMS is 6 times the keypoints' RMS error) ...
+#: by this (the prior's amplitudes allow more sliding than the fit leaves: on synthetic subjects the
+#: posterior's RMS is 6 times the keypoints' RMS error) ...
 POSTERIOR_SCALE = 0.2
 #: ... combined with this fraction of the distance between the keypoint of the landmark-guided
 #: NICP and of the shape-prior fit (two estimates, one led by the detector, one by the geometry:
-#: where they disagree, the model does not explain the scan, as at a real scan's eyes)
-DISAGREEMENT_SCALE = 0.25
-#: keypoints whose uncertainty exceeds this are listed for a check by hand (mm)
-CHECK_THRESHOLD_MM = 0.3
+#: where they disagree, the model does not explain the scan, as at a real scan's eyes) ...
+DISAGREEMENT_SCALE = 0.15
+#: ... and the keypoints above this (mm) are listed for a check by hand. The three numbers were
+#: chosen on 8 synthetic raw scans (benchmarks/keypoint_accuracy.py, seed 1: Spearman 0.76 against
+#: the actual errors, 5.9 keypoints listed per subject holding 95 % of the error above 0.5 mm; RMS
+#: uncertainty 1.4 x the RMS error) and checked on others (tests/test_pipeline.py, seed 0)
+CHECK_THRESHOLD_MM = 0.35
 
 
 @dataclass

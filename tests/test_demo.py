@@ -15,7 +15,7 @@ ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 
 def _check_outputs(out: Path, n: int) -> dict:
     means = {}
-    for kind in ("perturbed", "mean"):
+    for kind in ("err0.5", "err1.0", "err2.0", "mean"):
         res = json.loads((out / f"eval_{kind}" / "results.json").read_text())
         assert [s["status"] for s in res["subjects"]] == ["ok"] * n
         lines = (out / f"eval_{kind}" / "REALY_error.txt").read_text().splitlines()
@@ -62,6 +62,9 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
                  *sum((["--render-set", x] for x in fast), [])]) == 0
     printed = capsys.readouterr().out
     assert "realy-build run: 2 of 2 built" in printed
+    # the side-by-side table ends with the rankings on both benchmarks and a verdict
+    assert "== ranking of the methods, best first" in printed and "verdict: the built benchmark ranks" in printed
+    assert printed.count(" truth: ") == 5  # four regions and "all"
     bench = out / "benchmark"
     subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
     assert [Path(r["scan"]).name for r in subjects] == ["subject_01.obj", "zz_james.obj"]

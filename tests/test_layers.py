@@ -49,7 +49,8 @@ LAYERS: dict[str, int | str] = {
                                                      "template_keypoints", "pipeline", "pipeline_tasks")},
     "realy_build.pipeline_report": CORE,
     "realy_build.rendering.cli": PIPELINES,
-    **{f"realy_eval.{m}": EVAL for m in ("", "basis", "basis_cli", "cli", "pipeline", "protocol", "report")},
+    **{f"realy_eval.{m}": EVAL for m in ("", "agreement", "basis", "basis_cli", "cli", "pipeline", "protocol",
+                                           "report")},
     **{f"realy_eval.basis.{m}": EVAL for m in ("stack", "model", "measures", "figures", "files")},
 }
 LAYERS["realy_eval"] = LAYERS.pop("realy_eval.")

@@ -146,43 +146,48 @@ def _tree(root: Path, subdirs=("REALY_HIFI3D_keypoints", "REALY_scan_region", "R
     return out
 
 
+#: the prediction sets, graded in quality: S_L with a smooth error of 0.5, 1 and 2 mm, and the mean face
+METHODS = ("err0.5", "err1.0", "err2.0", "mean")
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    """B (the generator's benchmark, with perturbed predictions), the raw scans s1..s5 and their
-    units, mean-face predictions, and H (the truth S_L through the masks stage)."""
+    """B (the generator's benchmark), the raw scans s1..s5 and their units, the four prediction sets,
+    and H (the generator's true S_L and scan through the masks stage)."""
     _need()
     from realy_build.core.mesh import read_mesh
     from realy_build.data import load_template_inputs
     from realy_build.masks import transfer, write_subject
+    from realy_build.synth import make_sample_predictions, read_truths
 
     root = tmp_path_factory.mktemp("pipeline")
     B = root / "B"
     r = _run(_cmd("synth", "--template", "hifi3d", "--realy-data", str(REALY_DATA), "--out", str(B), "-n", str(N),
-                  "--density", "1", "--seed", str(SEED), "--predictions", str(root / "perturbed"), "--quiet"))
+                  "--density", "1", "--seed", str(SEED), "--quiet"))
     assert r.returncode == 0, r.stderr
     scans = root / "scans"
     scans.mkdir()
-    mean = root / "mean"
-    mean.mkdir()
     lines = []
     for k in range(1, N + 1):
         shutil.copy(B / "ground_truth" / str(k) / "scan_raw.obj", scans / f"s{k}.obj")
         t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
         lines.append(f"s{k} {t['mm_per_unit'] / t['s']!r}")
-        shutil.copy(REALY_DATA / "HIFI3D.obj", mean / f"{k}.obj")
     units = root / "units.txt"
     units.write_text("\n".join(lines) + "\n")
-    # H: the generator's truth (scan, S_L) through the paper's masks stage, as the pipeline builds B'
-    H = root / "H"
     inputs = load_template_inputs("hifi3d", None, REALY_DATA, None)
+    truths = read_truths(B)
+    for name in METHODS:
+        options = {"kind": "mean"} if name == "mean" else {"kind": "perturbed", "error_mm": float(name[3:])}
+        make_sample_predictions(truths, inputs.mesh, root / name, seed=SEED + 1, **options)
+    # H: the generator's truth (scan, S_L) through the masks stage, as the pipeline cuts B'
+    H = root / "H"
     for k in range(1, N + 1):
         scan = read_mesh(B / "ground_truth" / str(k) / "scan.obj")
         retopo = read_mesh(B / "ground_truth" / str(k) / "retopo.obj")
         res = transfer(scan, retopo, inputs.masks, inputs.keypoint_def.evaluate(retopo.vertices, retopo.faces), str(k))
         write_subject(H, str(k), scan, res)
     shutil.copy(B / "metrical_scale.txt", H / "metrical_scale.txt")
-    return {"root": root, "B": B, "H": H, "scans": scans, "units": units, "mean": mean,
-            "perturbed": root / "perturbed"}
+    return {"root": root, "B": B, "H": H, "scans": scans, "units": units, **{m: root / m for m in METHODS}}
 
 
 @pytest.fixture(scope="module")
@@ -244,74 +249,88 @@ def _evaluate(bench: Path, predictions: Path, save: Path) -> dict:
     return {k: v["mean"] for k, v in json.loads((save / "summary.json").read_text())["regions"].items()}
 
 
-def _with_true_keypoints(data, built) -> Path:
-    """B' with its keypoint files replaced by the truth's keypoints, carried into B''s frame (raw
-    frame by the generator's transform, then B''s alignment): what the keypoints alone change."""
-    from realy_build.core.keypoints import read_points
-
-    bench = built["bench"]
-    out = data["root"] / "Bp_true_keypoints"
-    shutil.rmtree(out, ignore_errors=True)
-    shutil.copytree(bench / "REALY_scan_region", out / "REALY_scan_region")
-    shutil.copy(bench / "metrical_scale.txt", out / "metrical_scale.txt")
-    (out / "REALY_HIFI3D_keypoints").mkdir()
-    for k in range(1, N + 1):
-        t = json.loads((data["B"] / "ground_truth" / str(k) / "transform.json").read_text())
-        a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
-        gt = read_points(data["B"] / "REALY_HIFI3D_keypoints" / f"{k}.obj")
-        raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
-        kp = a["scale"] * raw @ np.array(a["R"]).T + np.array(a["t"])
-        (out / "REALY_HIFI3D_keypoints" / f"{k}.obj").write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in kp))
-    return out
-
-
 @pytest.fixture(scope="module")
 def evaluations(data, built):
+    """Regional means (mm) of every method on B (the truth) and B' (built from the raw scans), and
+    of two methods on H (the truth's S_L through the masks stage)."""
     out = {}
-    for kind in ("mean", "perturbed"):
-        for name, bench in (("B", data["B"]), ("H", data["H"]), ("Bp", built["bench"]),
-                            ("Bp_true_keypoints", _with_true_keypoints(data, built))):
+    for kind in METHODS:
+        benches = [("B", data["B"]), ("Bp", built["bench"])]
+        if kind in ("err1.0", "mean"):
+            benches.append(("H", data["H"]))
+        for name, bench in benches:
             out[kind, name] = _evaluate(bench, data[kind], data["root"] / f"eval_{name}_{kind}")
     return out
 
 
-def test_evaluation_on_the_built_benchmark_agrees_with_the_truth(evaluations):
-    """Per region |mean_B' - mean_ref| against max(10 % of mean_ref, 0.05 mm): printed for B (the
-    generator's own regions) and H (the truth S_L cut by the paper's masks stage, as B' is cut);
-    asserted within the bounds measured for this build (BENCHMARKS.md, "realy-build run"). Rows
-    marked * are B' with the truth's keypoints: its regions with the true keypoints."""
-    rows = []
-    for kind in ("mean", "perturbed"):
-        for ref in ("B", "H"):
+def test_the_masks_stage_on_the_true_s_l_gives_the_generator_s_benchmark(data, evaluations):
+    """One region cut: the masks stage on the exact S_L cuts what the generator cut (IoU >= 0.99 per
+    region and subject) and evaluates to the generator's regional means within 2 %."""
+    ious = []
+    for k in range(1, N + 1):
+        with np.load(data["B"] / "ground_truth" / str(k) / "regions.npz") as z:
             for r in REGIONS:
-                a, b = evaluations[kind, "Bp"][r], evaluations[kind, ref][r]
-                rows.append((kind, ref, r, b, a, 100 * (a - b) / b, abs(a - b) <= max(0.1 * b, 0.05)))
-    for kind in ("mean", "perturbed"):  # B' with the true keypoints: what the keypoints alone change
+                a = set(z[f"{r}_scan_vertices"].tolist())
+                b = set(np.loadtxt(data["H"] / "REALY_scan_region" / str(k) / f"{r}_vertices.txt", dtype=int).tolist())
+                ious.append(len(a & b) / len(a | b))
+    print(f"region cut, masks stage on the true S_L against the generator's: IoU {min(ious):.4f} at worst")
+    assert min(ious) >= 0.99
+    for kind in ("err1.0", "mean"):
         for r in REGIONS:
-            a, h = evaluations[kind, "Bp_true_keypoints"][r], evaluations[kind, "H"][r]
-            rows.append((kind, "H", r + "*", h, a, 100 * (a - h) / h, abs(a - h) <= max(0.1 * h, 0.05)))
-    for row in rows:
-        kind, ref, r, b, a, pct, ok = row
-        print(f"{kind:9s} vs {ref} {r:8s} ref {b:.4f} built {a:.4f} ({pct:+.1f} %) {'ok' if ok else 'OUTSIDE'}")
-    # the mean face (a method far from every subject) is measured on B' as on the truth
-    for r in REGIONS:
-        a, h = evaluations["mean", "Bp"][r], evaluations["mean", "H"][r]
-        assert abs(a - h) <= max(0.3 * h, 0.05), (r, a, h)
-    # a method close to the truth (1.5 mm off) is measured within a few tenths of a millimetre
-    for r in REGIONS:
-        a, h = evaluations["perturbed", "Bp"][r], evaluations["perturbed", "H"][r]
-        assert abs(a - h) <= 0.35, (r, a, h)
+            b, h = evaluations[kind, "B"][r], evaluations[kind, "H"][r]
+            assert abs(h - b) <= 0.02 * b, (kind, r, b, h)
 
 
-def test_metrical_scale_and_keypoints_against_the_raw_scans(data, built):
-    """A distance on B' times its metrical scale is the raw scan's distance in mm (0.1 %); the
-    keypoints, taken back to the raw scan's frame, lie within 1 mm (median) of the truth."""
+def test_evaluation_on_the_built_benchmark_agrees_with_the_truth(evaluations):
+    """The contract: per method and region, the built benchmark's mean is within max(10 %, 0.05 mm)
+    of the truth's, and the methods are ranked as the truth ranks them in every region (Kendall's
+    tau 1 over the pairs whose truth means differ by more than 10 %)."""
+    from realy_eval.agreement import ranking_agreement, within
+
+    truth = {k: evaluations[k, "B"] for k in METHODS}
+    built = {k: evaluations[k, "Bp"] for k in METHODS}
+    worst = 0.0
+    for kind in METHODS:
+        for r in REGIONS:
+            t, b = truth[kind][r], built[kind][r]
+            worst = max(worst, abs(b - t) / t)
+            print(f"{kind:7s} {r:8s} truth {t:.4f} built {b:.4f} ({100 * (b - t) / t:+.1f} %)"
+                  f"{'' if within(t, b) else '  OUTSIDE'}")
+    rankings = ranking_agreement(truth, built, REGIONS)
+    for rk in rankings:
+        print(f"{rk.region:8s} truth {' < '.join(rk.truth_order)}; built {' < '.join(rk.built_order)}; "
+              f"tau {rk.tau:.2f} over {rk.pairs} pairs")
+    print(f"largest relative difference {100 * worst:.1f} %")
+    assert all(within(truth[k][r], built[k][r]) for k in METHODS for r in REGIONS)
+    assert all(rk.tau == 1.0 and rk.pairs >= 4 for rk in rankings)
+
+
+def _keypoint_errors(data, built) -> np.ndarray:
+    """(subject, evaluated keypoint) distances in mm between B''s keypoints and the truth's, both
+    taken to the raw scan's frame."""
     from realy_build.core.keypoints import read_points
+    from realy_build.pipeline_tasks import evaluated_keypoints
+
+    bench, B = built["bench"], data["B"]
+    out = []
+    for k in range(1, N + 1):
+        t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
+        a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
+        kp = read_points(bench / "REALY_HIFI3D_keypoints" / f"{k}.obj")
+        kp_raw = ((kp - np.array(a["t"])) / a["scale"]) @ np.array(a["R"])
+        gt = read_points(B / "REALY_HIFI3D_keypoints" / f"{k}.obj")
+        gt_raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
+        out.append(np.linalg.norm(kp_raw - gt_raw, axis=1)[list(evaluated_keypoints())] * t["mm_per_unit"] / t["s"])
+    return np.array(out)
+
+
+def test_metrical_scale_against_the_raw_scans(data, built):
+    """A distance on B' times its metrical scale is the raw scan's distance in mm (0.1 %)."""
     from realy_build.core.mesh import read_mesh
 
     bench, B = built["bench"], data["B"]
     scales = [float(x) for x in (bench / "metrical_scale.txt").read_text().split()]
-    medians, worst = [], []
+    worst = []
     for k in range(1, N + 1):
         t = json.loads((B / "ground_truth" / str(k) / "transform.json").read_text())
         raw_mm = t["mm_per_unit"] / t["s"]
@@ -324,16 +343,44 @@ def test_metrical_scale_and_keypoints_against_the_raw_scans(data, built):
         d_b = np.linalg.norm(nose[i] - nose[j], axis=1)[keep] * scales[k - 1]
         d_raw = np.linalg.norm(raw[idx[i]] - raw[idx[j]], axis=1)[keep] * raw_mm
         worst.append(float(np.max(np.abs(d_b / d_raw - 1))))
-        assert worst[-1] < 1e-3
-        a = json.loads((bench / "work" / str(k) / "align" / "alignment.json").read_text())
-        kp = read_points(bench / "REALY_HIFI3D_keypoints" / f"{k}.obj")
-        kp_raw = ((kp - np.array(a["t"])) / a["scale"]) @ np.array(a["R"])
-        gt = read_points(B / "REALY_HIFI3D_keypoints" / f"{k}.obj")
-        gt_raw = t["s"] * gt @ np.array(t["R"]).T + np.array(t["t"])
-        medians.append(float(np.median(np.linalg.norm(kp_raw - gt_raw, axis=1)) * raw_mm))
-    print("keypoints to the truth, median mm per subject:", np.round(medians, 3),
-          f"; distances x metrical scale against the raw scan's mm: largest relative difference {max(worst):.2e}")
-    assert max(medians) <= 1.0
+    print(f"distances x metrical scale against the raw scan's mm: largest relative difference {max(worst):.2e}")
+    assert max(worst) < 1e-3
+
+
+def test_keypoints_against_the_truth(data, built):
+    """The 52 keypoints the evaluation uses, in the raw scan's frame: <= 0.2 mm median and <= 0.6 mm
+    at the 95th percentile from the truth over all subjects (benchmarks/keypoint_accuracy.py has the
+    figures on more subjects, with the wrap before the shape prior and the exact-landmark floor)."""
+    e = _keypoint_errors(data, built)
+    print(f"keypoints to the truth: median {np.median(e):.3f} mm, p95 {np.quantile(e, 0.95):.3f} mm; median per "
+          f"subject {np.round(np.median(e, axis=1), 3)}")
+    assert np.median(e) <= 0.2 and np.quantile(e, 0.95) <= 0.6
+
+
+def test_the_keypoint_uncertainty_is_honest(data, built):
+    """Each subject's keypoint uncertainty (work/<id>/wrap/keypoint_uncertainty.json, also in the
+    summary) ranks its keypoints like their actual errors (Spearman >= 0.5 over subjects and the
+    evaluated keypoints), and the keypoints listed for a check hold most of the error above 0.5 mm."""
+    from scipy.stats import spearmanr
+
+    from realy_build.pipeline_tasks import evaluated_keypoints
+
+    e = _keypoint_errors(data, built)
+    ev = list(evaluated_keypoints())
+    summary = {s["id"]: s for s in json.loads((built["bench"] / "report" / "summary.json").read_text())["subjects"]}
+    u, listed = [], np.zeros_like(e, dtype=bool)
+    for k in range(1, N + 1):
+        doc = json.loads((built["bench"] / "work" / str(k) / "wrap" / "keypoint_uncertainty.json").read_text())
+        assert summary[str(k)]["keypoints"]["uncertainty_mm"] == doc["uncertainty_mm"]
+        assert summary[str(k)]["keypoints"]["check"] == doc["check"] and set(doc["check"]) <= set(ev)
+        u.append(np.asarray(doc["uncertainty_mm"])[ev])
+        listed[k - 1, [ev.index(c) for c in doc["check"]]] = True
+    rho = spearmanr(np.ravel(u), e.ravel()).correlation
+    over = np.maximum(e - 0.5, 0.0)
+    share = over[listed].sum() / over.sum() if over.sum() > 0 else 1.0
+    print(f"uncertainty against error: Spearman {rho:.3f}; listed: {listed.sum(axis=1).tolist()} keypoints per "
+          f"subject, holding {100 * share:.0f} % of the error above 0.5 mm ({int((e > 0.5).sum())} keypoints above)")
+    assert rho >= 0.5 and share > 0.5
 
 
 # ----------------------------------------------------------------------------------- reruns
@@ -552,6 +599,52 @@ def test_bad_scans_fail_alone_with_one_line_each(data, tmp_path):
     assert (bench / "metrical_scale.txt").read_text().split()[1:] == ["nan"] * 5
     summary = json.loads((bench / "report" / "summary.json").read_text())
     assert [s["status"] for s in summary["subjects"]] == ["built"] + ["failed"] * 5
+
+
+def test_a_partial_scan_is_built_only_with_a_flag_and_realy_eval_says_so(data, tmp_path):
+    """A scan whose chin is cut off (below the middle of the lower lip and the chin) fails with the
+    covered fraction of each short region; with --allow-partial it is built and flagged (without
+    redoing the alignment or the wrap), transfer.json records the coverage, and realy-eval names
+    the partial regions on the subject's line."""
+    from realy_build.core.face import face_frame
+    from realy_build.core.keypoints import read_points
+    from realy_build.core.obj import read_obj, write_obj
+
+    gt = data["B"] / "ground_truth" / "2"
+    raw, aligned = read_obj(gt / "scan_raw.obj"), read_obj(gt / "scan.obj")
+    kp = read_points(data["B"] / "REALY_HIFI3D_keypoints" / "2.obj")
+    frame = face_frame(kp)
+    y, k = frame.to_canonical(aligned.vertices)[:, 1], frame.to_canonical(kp)[:, 1]
+    part, _ = raw.submesh((y > (k[8] + k[57]) / 2)[raw.faces].all(axis=1))
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    write_obj(scans / "s2.obj", part)
+    bench = tmp_path / "bench"
+    r = _run(run_args(scans, bench, data["units"], "--stages", "align,wrap,masks", "--workers", "1"))
+    assert r.returncode == 1 and "0 of 1 built" in r.stdout
+    line = next(ln for ln in r.stderr.splitlines() if "FAILED" in ln)
+    assert "subject 1:" in line and "s2.obj" in line and "partial scan: cheek" in line and "--allow-partial" in line
+    assert "Traceback" not in r.stderr and not (bench / "REALY_HIFI3D_keypoints" / "1.obj").exists()
+    stamps = {s: (bench / "work" / "1" / s / "stamp.json").read_text() for s in ("align", "wrap")}
+    r = _run(run_args(scans, bench, data["units"], "--stages", "align,wrap,masks", "--workers", "1", "--allow-partial"))
+    assert r.returncode == 0 and "1 of 1 built; 1 task(s) run" in r.stdout, r.stdout + r.stderr
+    assert {s: (bench / "work" / "1" / s / "stamp.json").read_text() for s in stamps} == stamps
+    doc = json.loads((bench / "REALY_scan_region" / "1" / "transfer.json").read_text())
+    assert doc["partial"] and 0.5 < doc["coverage"]["cheek"] < 0.95 and doc["coverage"]["nose"] > 0.95
+    summary = json.loads((bench / "report" / "summary.json").read_text())["subjects"][0]
+    assert any(f.startswith("partial scan: cheek") for f in summary["flags"])
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    shutil.copy(REALY_DATA / "HIFI3D.obj", pred / "1.obj")
+    r = _run([str(Path(sys.executable).parent / "realy-eval"), "--REALY_HIFI3D_keypoints",
+              str(bench / "REALY_HIFI3D_keypoints"), "--REALY_scan_region", str(bench / "REALY_scan_region"),
+              "--scale_path", str(bench / "metrical_scale.txt"), "--prediction", str(pred), "--template_dir",
+              str(REALY_DATA), "--save", str(tmp_path / "eval"), "--no_plots", "--no_error_maps", "--quiet"])
+    assert r.returncode == 0, r.stderr
+    assert "realy-eval: subject 1: partial scan: cheek" in r.stderr
+    assert "subject 1: partial scan: cheek" in (tmp_path / "eval" / "summary.txt").read_text()
+    res = json.loads((tmp_path / "eval" / "results.json").read_text())["subjects"][0]
+    assert res["status"] == "ok" and res["message"].startswith("partial scan: cheek")
 
 
 # ---------------------------------------------------------------------------------- report

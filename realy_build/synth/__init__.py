@@ -28,6 +28,7 @@ from .layout import (
     generate_benchmark,
     has_default_shape_model,
     read_subject_truth,
+    read_truths,
     save_npz_deterministic,
 )
 from .options import DEFAULT_BUMPS, SYNTH_FORMAT, SYNTH_JSON, Bump, RegionTruth, SubjectTruth, SynthOptions
@@ -36,4 +37,5 @@ from .predictions import PREDICTION_KINDS, SamplePrediction, make_region_swap_pr
 __all__ = ["DEFAULT_BUMPS", "PREDICTION_KINDS", "SYNTH_FORMAT", "SYNTH_JSON", "SYNTH_OWNER", "Bump", "RegionTruth",
            "SamplePrediction", "SubjectTruth", "SynthOptions", "benchmark_root_problem", "check_benchmark_root",
            "generate_benchmark", "has_default_shape_model",
-           "make_region_swap_prediction", "make_sample_predictions", "read_subject_truth", "save_npz_deterministic"]
+           "make_region_swap_prediction", "make_sample_predictions", "read_subject_truth", "read_truths",
+           "save_npz_deterministic"]

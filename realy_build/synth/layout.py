@@ -24,7 +24,7 @@ from ..core.face import OUTER_EYE_DISTANCE_MM, OUTER_EYE_KEYPOINTS, mm_per_unit_
 from ..core.fileio import OUTPUT_MARKER, atomic_path, pid_alive, replaceable_problem, staged_outputs, write_text_atomic
 from ..core.geometry import vertex_normals
 from ..core.guard import check_number
-from ..core.keypoints import BarycentricKeypoints
+from ..core.keypoints import BarycentricKeypoints, read_points
 from ..core.layout import GROUND_TRUTH_DIR, KEYPOINT_DIR, METRICAL_SCALE_FILE, REGION_DIR, REGIONS
 from ..core.mesh import Mesh
 from ..core.obj import read_obj, write_obj, write_points_obj
@@ -401,3 +401,21 @@ def read_subject_truth(out_root: str | Path, subject_id: str) -> dict[str, Any]:
             "arrays": arrays,
             "raw_transform": Similarity.from_json(transform),
             "mm_per_unit": float(transform.get("mm_per_unit", transform.get("metrical_scale")))}  # old key name
+
+
+def read_truths(out_root: str | Path) -> list[SubjectTruth]:
+    """The subjects of a benchmark written by :func:`generate_benchmark` as :class:`SubjectTruth`
+    records, read back from its files (S_L, keypoints, raw transform, mm per unit; the region
+    records are left empty): what :func:`~realy_build.synth.make_sample_predictions` needs."""
+    root = Path(out_root)
+    try:
+        ids = [str(s["id"]) for s in json.loads((root / SYNTH_JSON).read_text(encoding="utf-8"))["subjects"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError("not a synthetic benchmark (no readable synth.json)", root / SYNTH_JSON) from None
+    out = []
+    for sid in ids:
+        t = read_subject_truth(root, sid)
+        kp = read_points(root / KEYPOINT_DIR / f"{sid}.obj", sid)
+        out.append(SubjectTruth(sid, t["mm_per_unit"], 1.0, t["retopo"], kp, t["raw_transform"], {}, 0, 0,
+                                root / GROUND_TRUTH_DIR / sid, {}))
+    return out
