@@ -93,7 +93,7 @@ def rewrap(options, sid: str, variant: str, exact: np.ndarray | None = None) -> 
     elif variant == "floor":
         landmarks = exact[w.use]
     res = wrap(w.scan, inputs.mesh, None, w.sources, landmarks, facial, wopts, subject=sid, warn=lambda m: None,
-               prior=state.prior(options), template_mm_per_unit=inputs.mm_per_unit)
+               prior=state.prior(options), template_mm_per_unit=inputs.mm_per_unit, masks=inputs.masks)
     kp = inputs.keypoint_def.evaluate(res.retopo.vertices, res.retopo.faces)
     return SurfaceQuery(w.scan.vertices, w.scan.faces).closest(kp).points
 

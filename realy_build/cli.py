@@ -287,7 +287,8 @@ def run_wrap(args: argparse.Namespace) -> int:
     with working_on(subject, args.scan):
         facial = face_part_mask(inputs.mesh, inputs.masks, inputs.mm_per_unit, args.face_margin_mm)
         result = wrap(scan, inputs.mesh, inputs.keypoint_def, inputs.keypoints, landmarks, facial, options,
-                      subject=subject, landmarks_path=args.scan_landmarks)
+                      subject=subject, landmarks_path=args.scan_landmarks, masks=inputs.masks,
+                      template_mm_per_unit=inputs.mm_per_unit)
         result.report["template"] = inputs.name
         result.report["facial_region"] = ("template masks from " + str(args.template_masks) if args.template_masks
                                           else "generated automatically from the template's keypoints "

@@ -508,7 +508,7 @@ def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
     adir = stage_dir(options, subject, "align")
     result = wrap(w.scan, inputs.mesh, None, w.sources, w.landmarks, facial, w.options, subject=subject.id,
                   landmarks_path=adir / "alignment.json", warn=warnings.append, prior=state.prior(options),
-                  template_mm_per_unit=inputs.mm_per_unit)
+                  template_mm_per_unit=inputs.mm_per_unit, masks=inputs.masks)
     result.report["template"] = inputs.name
     result.report["landmarks"] = {"source": "the alignment's detected landmarks (alignment.json)",
                                   "used": int(w.use.sum()), "dropped_by_alignment": w.dropped}

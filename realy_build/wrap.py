@@ -110,6 +110,7 @@ class WrapOptions:
     prior: PriorOptions = PriorOptions()
     prior_fit: FitOptions = FitOptions()
     prior_landmark_sd_mm: float | None = None
+    prior_eye_margin_mm: float = 8.0  # no data term this close to the eyeball cavity (prior_data_vertices)
 
     def check(self) -> WrapOptions:
         """The options when every number is usable (type, finite, in range); else a one-line
@@ -124,6 +125,7 @@ class WrapOptions:
         check_number(self.landmark_projection_mm, "landmark_projection_mm", minimum=0.0)
         if self.prior_landmark_sd_mm is not None:
             check_number(self.prior_landmark_sd_mm, "prior_landmark_sd_mm", minimum=0.0, min_open=True)
+        check_number(self.prior_eye_margin_mm, "prior_eye_margin_mm", minimum=0.0)
         self.prior.check()
         self.prior_fit.check()
         if not self.stages:
@@ -144,6 +146,23 @@ class WrapResult:
 def facial_vertices(template: Mesh, facial_faces: np.ndarray) -> np.ndarray:
     """The template vertices of the facial region (the faces the wrap fits), sorted."""
     return np.unique(template.faces[np.asarray(facial_faces, dtype=bool)].ravel())
+
+
+def prior_data_vertices(template: Mesh, facial_faces: np.ndarray, masks, template_mm_per_unit: float,
+                        eye_margin_mm: float) -> np.ndarray:
+    """The template vertices with a data term in the shape-prior fit: the facial region's, without
+    those within ``eye_margin_mm`` of the template's eyeball cavity (``masks.cavities["eyeballs"]``,
+    when there is one). A real scan has the eyeball where the template has an opening: fitted to it,
+    the lids move (on the real scan james the eye keypoints went 2.2 -> 3.2 mm from the annotation;
+    with the margin 2.7 mm, BENCHMARKS.md "Keypoints on the scan")."""
+    fv = facial_vertices(template, facial_faces)
+    eyes = getattr(masks, "cavities", {}).get("eyeballs") if masks is not None else None
+    if eye_margin_mm <= 0 or eyes is None or len(eyes) == 0:
+        return fv
+    from scipy.spatial import cKDTree
+
+    d = cKDTree(template.vertices[np.asarray(eyes, dtype=np.int64)]).query(template.vertices[fv])[0]
+    return fv[d * template_mm_per_unit > eye_margin_mm]
 
 
 #: the priors made in this process, newest last (a batch wraps many scans onto one template)
@@ -357,11 +376,12 @@ def wrap_error(scan: Mesh, retopo: Mesh, facial_faces: np.ndarray, mm_per_unit: 
 def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: np.ndarray,
          scan_landmarks: np.ndarray, facial_faces: np.ndarray, options: WrapOptions = WrapOptions(), *,
          subject: str | None = None, landmarks_path=None, warn=None, prior: DeformationPrior | None = None,
-         template_mm_per_unit: float | None = None) -> WrapResult:
+         template_mm_per_unit: float | None = None, masks=None) -> WrapResult:
     """Deform ``template`` onto ``scan`` (both in the aligned frame); ``facial_faces`` (boolean
     over the template's faces) is the region fitted to the scan. ``prior``: the template's
     :func:`make_prior` (made here when the options ask for the shape-prior fit and none is given,
-    with ``template_mm_per_unit``, default the scan's)."""
+    with ``template_mm_per_unit``, default the scan's); ``masks``: the template's region masks, whose
+    eyeball cavity keeps the eye openings out of that fit's data (:func:`prior_data_vertices`)."""
     warn = warn or (lambda msg: log.warning("subject %s: %s", subject, msg))
     t0 = time.perf_counter()
     options.check()
@@ -443,7 +463,9 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             from dataclasses import replace
 
             fit_options = replace(fit_options, landmark_sd_mm=options.prior_landmark_sd_mm)
-        fit = fit_surface(prior, template.faces, res.vertices, facial_vertices(template, facial_faces), target.query,
+        data_vertices = prior_data_vertices(template, facial_faces, masks, template_mm_per_unit or options.mm_per_unit,
+                                            options.prior_eye_margin_mm)
+        fit = fit_surface(prior, template.faces, res.vertices, data_vertices, target.query,
                           vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
                           landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped)
         fitted_n = fit.vertices
@@ -475,7 +497,8 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             "noise_mm": fit.noise_mm, "correspondences": fit.correspondences, "fitted_points": fit.fitted_points,
             "last_step_mm": fit.last_step_mm, "rank": prior.rank, "variance_kept": prior.variance_fraction,
             "prior": asdict(options.prior), "fit": asdict(options.prior_fit),
-            "landmark_sd_mm": options.prior_landmark_sd_mm},
+            "landmark_sd_mm": options.prior_landmark_sd_mm, "eye_margin_mm": options.prior_eye_margin_mm,
+            "data_vertices": int(data_vertices.size)},
         "spike_removal": spikes, "flipped_scan_normals": bool(flipped), "scan_components": n_comp,
         "facial_template_vertices": int(facial_v.sum()), "mm_per_unit": options.mm_per_unit,
         "seconds": round(time.perf_counter() - t0, 3),
