@@ -17,9 +17,23 @@ bl_info = {
     "category": "Import-Export",
 }
 
-from . import camera_ops, draw, errormap_ops, import_ops, keypoint_ops, mask_ops, pick, prefs, props, stage_ops, ui  # noqa: E402
+from . import (  # noqa: E402
+    built_ops,
+    camera_ops,
+    draw,
+    errormap_ops,
+    import_ops,
+    keypoint_ops,
+    mask_ops,
+    pick,
+    prefs,
+    props,
+    stage_ops,
+    ui,
+)
 
-_MODULES = (prefs, props, import_ops, keypoint_ops, pick, mask_ops, errormap_ops, camera_ops, stage_ops, ui, draw)
+_MODULES = (prefs, props, import_ops, built_ops, keypoint_ops, pick, mask_ops, errormap_ops, camera_ops, stage_ops,
+            ui, draw)
 
 
 def register():

@@ -1,5 +1,6 @@
 """The active object's keypoints drawn over the 3D view: dots (POST_VIEW, the active one larger and
-yellow) and their numbers (POST_PIXEL, ``blf``).
+yellow, the ones a built subject's wrap asks to check by hand larger and orange) and their numbers
+(POST_PIXEL, ``blf``; a keypoint to check in orange).
 
 Only with a window (not in ``bpy.app.background``: there is no GPU context there). The built-in
 shader names changed across the versions the add-on supports: ``POINT_UNIFORM_COLOR`` (4.x+, a
@@ -20,6 +21,9 @@ POINT_PX = 7.0
 ACTIVE_PX = 12.0
 COLOUR = (0.15, 0.85, 1.0, 1.0)
 ACTIVE_COLOUR = (1.0, 0.85, 0.1, 1.0)
+#: keypoints to check by hand (a built subject's ``check`` list: meshdata.check_slots)
+CHECK_PX = 10.0
+CHECK_COLOUR = (1.0, 0.35, 0.05, 1.0)
 LABEL_COLOUR = (1.0, 1.0, 1.0, 0.9)
 LABEL_PX = 11
 
@@ -58,6 +62,22 @@ def placed_world(obj) -> tuple[np.ndarray, np.ndarray]:
     return idx, xyz[idx] @ M[:3, :3].T + M[:3, 3]
 
 
+def point_groups(obj, idx: np.ndarray) -> list[tuple[np.ndarray, tuple, float]]:
+    """``(selection of idx, colour, size in pixels)`` of each kind of dot, drawn in this order (the
+    active keypoint last, on top): the others, the ones to check, the active one."""
+    active = obj.realy.active_slot
+    check = np.isin(idx, meshdata.check_slots(obj))
+    return [((idx != active) & ~check, COLOUR, POINT_PX), ((idx != active) & check, CHECK_COLOUR, CHECK_PX),
+            (idx == active, ACTIVE_COLOUR, ACTIVE_PX)]
+
+
+def label_colour(obj, k: int, check: set[int]) -> tuple:
+    """The colour of keypoint ``k``'s number (``check``: the slots to check)."""
+    if k == obj.realy.active_slot:
+        return ACTIVE_COLOUR
+    return CHECK_COLOUR if k in check else LABEL_COLOUR
+
+
 def _draw_points():
     obj = bpy.context.active_object
     idx, pts = placed_world(obj)
@@ -70,10 +90,9 @@ def _draw_points():
     from gpu_extras.batch import batch_for_shader
 
     shader, sized = found
-    active = obj.realy.active_slot
     gpu.state.blend_set("ALPHA")
     gpu.state.depth_test_set("NONE")  # always on top: a keypoint on the far side still shows
-    for sel, colour, px in ((idx != active, COLOUR, POINT_PX), (idx == active, ACTIVE_COLOUR, ACTIVE_PX)):
+    for sel, colour, px in point_groups(obj, idx):
         if not sel.any():
             continue
         batch = batch_for_shader(shader, "POINTS", {"pos": [tuple(p) for p in pts[sel].astype(np.float32)]})
@@ -108,11 +127,12 @@ def _draw_labels():
     except TypeError:  # Blender 3.x: blf.size(fontid, size, dpi)
         blf.size(font, int(LABEL_PX * scale), 72)
     active = obj.realy.active_slot
+    check = set(meshdata.check_slots(obj).tolist())
     for k, p in zip(idx, pts):
         xy = view3d_utils.location_3d_to_region_2d(region, rv3d, Vector(p))
         if xy is None:
             continue
-        blf.color(font, *(ACTIVE_COLOUR if k == active else LABEL_COLOUR))
+        blf.color(font, *label_colour(obj, int(k), check))
         blf.position(font, xy.x + 6 * scale, xy.y + 4 * scale, 0)
         blf.draw(font, obj.realy.slots[k].name if k == active and k < len(obj.realy.slots) else str(int(k)))
 

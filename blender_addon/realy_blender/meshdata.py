@@ -16,6 +16,9 @@ Conventions (the contract of every operator):
   ``realy_kp_tri`` (triangle per slot, -1 for an empty slot), ``realy_kp_w`` (b1, b2 per slot: the
   point is ``b1 v0 + b2 v1 + (1 - b1 - b2) v2``) and ``realy_kp_xyz`` (the point, object space).
   Object space is the file's space: imported objects keep an identity transform.
+* A built subject's keypoints (``built_ops``) also have ``realy_kp_uncertainty_mm`` (mm per slot)
+  and ``realy_kp_check`` (the slots to check by hand, largest uncertainty first); the slot list
+  shows both (``check``, ``uncertainty_mm``; -1: unknown).
 """
 
 from __future__ import annotations
@@ -138,9 +141,11 @@ def keypoints_of(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     S = slot_count(obj)
     if "realy_kp_tri" not in obj:
         return np.full(S, -1, dtype=np.int64), np.zeros((S, 3)), np.zeros((S, 3))
-    tri = np.asarray(obj["realy_kp_tri"], dtype=np.int64)
-    b = np.asarray(obj["realy_kp_w"], dtype=np.float64).reshape(-1, 2)
-    xyz = np.asarray(obj["realy_kp_xyz"], dtype=np.float64).reshape(-1, 3)
+    # copies: np.asarray of a double ID property array is a view of its memory, which the next
+    # set_keypoints overwrites (or frees)
+    tri = np.array(obj["realy_kp_tri"], dtype=np.int64)
+    b = np.array(obj["realy_kp_w"], dtype=np.float64).reshape(-1, 2)
+    xyz = np.array(obj["realy_kp_xyz"], dtype=np.float64).reshape(-1, 3)
     return tri, np.stack([b[:, 0], b[:, 1], 1.0 - b[:, 0] - b[:, 1]], axis=1), xyz
 
 
@@ -162,12 +167,25 @@ def ensure_slots(obj) -> None:
         slots.clear()
         for k in range(S):
             slots.add().name = KEYPOINT_NAMES[k]
+    check = set(int(k) for k in obj.get("realy_kp_check", ()))
+    unc = obj.get("realy_kp_uncertainty_mm")
     for k in range(S):
         placed = tri is not None and int(tri[k]) >= 0
         if slots[k].placed != placed:
             slots[k].placed = placed
+        if slots[k].check != (k in check):
+            slots[k].check = k in check
+        u = float(unc[k]) if unc is not None and k < len(unc) else -1.0
+        if abs(slots[k].uncertainty_mm - u) > 1e-6:
+            slots[k].uncertainty_mm = u
     if not 0 <= obj.realy.active_slot < S:
         obj.realy.active_slot = 0
+
+
+def check_slots(obj) -> np.ndarray:
+    """The slots to check by hand (``realy_kp_check``, largest uncertainty first) that the object has."""
+    S = slot_count(obj)
+    return np.array([int(k) for k in obj.get("realy_kp_check", ()) if 0 <= int(k) < S], dtype=np.int64)
 
 
 def empty_keypoints(obj, slots: int) -> None:

@@ -10,6 +10,10 @@ class REALY_PG_slot(bpy.types.PropertyGroup):
     """One keypoint slot in the list (its numbers live in the object's ID properties)."""
 
     placed: BoolProperty(name="Placed", default=False)
+    check: BoolProperty(name="Check", default=False,
+                        description="The benchmark's wrap is unsure of this keypoint: check it by hand")
+    uncertainty_mm: FloatProperty(name="Uncertainty (mm)", default=-1.0,
+                                  description="The keypoint's uncertainty from the wrap (mm; -1: unknown)")
 
 
 class REALY_PG_region_error(bpy.types.PropertyGroup):

@@ -1,6 +1,7 @@
 """The add-on's sidebar: View3D > Sidebar (N) > REALY, one panel per task.
 
-Import (meshes and REALY subjects), Keypoints (the slot list, load/save, the pick tool, mirror,
+Import (meshes, REALY subjects and subjects of a built benchmark), Keypoints (the slot list with
+the keypoints to check highlighted, load/save, a built subject's refinement, the pick tool, mirror,
 snap), Masks (load/save/auto and the region groups' vertex counts), Error map (load, the heat-map's
 range, its colour legend and the per-region summary), Cameras (load a views.json, look through
 each camera) and Stages (run the suite's commands, their progress, cancel).
@@ -15,6 +16,7 @@ srna" and returns None, so setting its properties would raise in the middle of t
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import bpy
 import numpy as np
@@ -31,6 +33,8 @@ CATEGORY = "REALY"
 LEGEND_STEPS = 6
 #: Vertex counts of the mask groups are recounted at most this often while nothing tells of a change.
 COUNT_REFRESH_SECONDS = 2.0
+#: Buttons per row for the keypoints to check
+CHECK_COLUMNS = 6
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -133,13 +137,34 @@ class REALY_PG_legend(bpy.types.PropertyGroup):
 
 # --------------------------------------------------------------------------------- the list
 class REALY_UL_keypoints(bpy.types.UIList):
-    """The active mesh's keypoint slots: index and name, and whether the slot is placed."""
+    """The active mesh's keypoint slots: index and name, the uncertainty (a built subject's, in mm)
+    and whether the slot is placed; a keypoint to check by hand is drawn in red with a warning icon."""
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0, flt_flag=0):
         name = item.name if item.name.startswith(f"{index:02d}") else f"{index:02d} {item.name}"
         row = layout.row(align=True)
-        row.label(text=name)
+        row.alert = item.check
+        row.label(text=name, icon="ERROR" if item.check else "NONE")
+        if item.uncertainty_mm >= 0:
+            row.label(text=f"{item.uncertainty_mm:.2f} mm")
         row.label(text="", icon="CHECKMARK" if item.placed else "DOT")
+
+
+def check_buttons(layout, obj) -> None:
+    """A built subject's keypoints to check by hand: a red heading and one button per keypoint
+    (largest uncertainty first) that makes it the list's active slot (Blender's own
+    ``wm.context_set_int``), ready for the pick tool's drag."""
+    check = [int(k) for k in meshdata.check_slots(obj)]
+    if not check:
+        return
+    box = layout.box()
+    row = box.row()
+    row.alert = True
+    threshold = obj.get("realy_kp_check_threshold_mm")
+    row.label(text="To check" + (f" (> {threshold:g} mm)" if threshold is not None else ""), icon="ERROR")
+    grid = box.grid_flow(columns=CHECK_COLUMNS, even_columns=True, align=True)
+    for k in check:
+        button(grid, "wm.context_set_int", str(k), data_path="active_object.realy.active_slot", value=k)
 
 
 # ------------------------------------------------------------------------------------ panels
@@ -157,11 +182,14 @@ class REALY_PT_import(_Panel, bpy.types.Panel):
         col = self.layout.column(align=True)
         button(col, "realy.import_mesh", "Mesh (OBJ/PLY)", "IMPORT")
         button(col, "realy.import_subject", "REALY Subject", "OUTLINER_COLLECTION")
+        button(col, "realy.import_built_subject", "Built Subject to Check", "VIEWZOOM")
         obj = active_mesh(context)
         if obj is not None and "realy_vertices" in obj:
             col = self.layout.column(align=True)
             col.label(text=obj.name, icon="MESH_DATA")
             col.label(text=f"{obj['realy_vertices']} vertices, {obj['realy_triangles']} triangles")
+            if "realy_bench" in obj:
+                col.label(text=f"Built subject {obj.get('realy_subject', '?')} ({Path(obj['realy_bench']).name})")
 
 
 class REALY_PT_keypoints(_Panel, bpy.types.Panel):
@@ -182,10 +210,13 @@ class REALY_PT_keypoints(_Panel, bpy.types.Panel):
         if obj is None:
             no_mesh(layout, context)
             return
+        if "realy_bench" in obj:  # a built subject (built_ops): its refinement goes back to the benchmark
+            button(layout, "realy.save_refinement", "Save Refinement", "FILE_TICK")
         slots = obj.realy.slots
         if len(slots):
             placed = sum(1 for s in slots if s.placed)
             layout.label(text=f"{placed}/{len(slots)} placed")
+            check_buttons(layout, obj)
             layout.template_list("REALY_UL_keypoints", "", obj.realy, "slots", obj.realy, "active_slot", rows=6)
         else:
             layout.label(text="No keypoints yet: load a file, or pick", icon="INFO")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 import pytest
-from addon_helpers import active, import_template
+from addon_helpers import active, import_template, write_built_subject
 from realy_blender import mask_ops, ui
 
 
@@ -35,6 +35,12 @@ class Layout:
     def __init__(self, log):
         self.log = log
         self.enabled = True
+
+    def __setattr__(self, key, value):
+        assert key in ("log", "enabled", "alert"), f"UILayout has no attribute {key!r} set here"
+        if key == "alert" and value:  # a row drawn in red: the next entries are inside it
+            self.log.append(("alert", True))
+        object.__setattr__(self, key, value)
 
     def _child(self, *args, **kwargs):
         return Layout(self.log)
@@ -127,6 +133,33 @@ def test_panels_draw_a_mesh_with_everything_loaded():
     legend = [ui.legend_colour(i) for i in range(ui.LEGEND_STEPS)]
     assert legend[0][2] > 0.4 and legend[0][0] == 0 and legend[-1][0] > 0.4 and legend[-1][2] == 0  # blue .. red
     assert tuple(bpy.context.window_manager.realy_legend.c5) == pytest.approx(legend[-1])
+
+
+def test_panels_draw_a_built_subject_with_the_keypoints_to_check(tmp_path):
+    write_built_subject(tmp_path, "1", check=(35, 31))
+    out = texts(draw_all())
+    assert "operator realy.import_built_subject Built Subject to Check" in out
+    assert "realy.save_refinement" not in out and "To check" not in out
+    assert bpy.ops.realy.import_built_subject(directory=str(tmp_path), subject="1") == {"FINISHED"}
+    log = draw_all()
+    out = texts(log)
+    assert "operator realy.save_refinement Save Refinement" in out
+    assert f"Built subject 1 ({tmp_path.name})" in out
+    assert "To check (> 0.3 mm)" in out
+    # one button per keypoint to check, largest uncertainty first (as the wrap listed them): it makes
+    # that keypoint the list's active slot
+    assert [e[2] for e in log if e[:2] == ("operator", "wm.context_set_int")] == ["35", "31"]
+    obj = active()
+    assert bpy.ops.wm.context_set_int(data_path="active_object.realy.active_slot", value=31) == {"FINISHED"}
+    assert obj.realy.active_slot == 31
+    labels = [e for e in log if e[0] in ("label", "alert")]
+    rows = {e[1]: i for i, e in enumerate(labels) if e[0] == "label" and e[1][:2].isdigit() and " " in e[1]}
+    alerted = sorted(int(name[:2]) for name, i in rows.items() if i and labels[i - 1] == ("alert", True))
+    assert alerted == [31, 35]
+    assert labels[rows["35 nose base 4"] + 1] == ("label", "0.90 mm")
+    assert labels[rows["31 nose base 0"] + 1] == ("label", "0.80 mm")
+    assert labels[rows["00 jaw 0"] + 1] == ("label", "0.05 mm")
+    assert "85/85 placed" in out
 
 
 def test_a_running_stage_shows_progress_and_cancel():
