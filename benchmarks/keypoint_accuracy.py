@@ -23,9 +23,13 @@ landmarks: median and worst per group (brows, nose base, eyes, mouth; the jaw an
 left out of the overall median, as annotation conventions differ most there), and the seven gICP
 keypoints, before and after.
 
+--ablation N: on the first N subjects also the steps between (``ABLATION``): issue 16's wrap with
+the exact landmarks, with landmark-free NICP stages added, the shape prior without its 6 mm scale,
+with the landmarks at 2 mm, without the eye margin.
+
 Usage:
   .venv/bin/python benchmarks/keypoint_accuracy.py [--subjects 8] [--seed 1] [--density 2] [--james]
-      [--work /tmp/realy_keypoint_accuracy] [--out results.json]
+      [--ablation N] [--work /tmp/realy_keypoint_accuracy] [--out results.json]
 """
 
 from __future__ import annotations
@@ -78,22 +82,48 @@ def to_raw(points: np.ndarray, alignment: dict) -> np.ndarray:
     return ((points - np.array(alignment["t"])) / alignment["scale"]) @ np.array(alignment["R"])
 
 
+#: --ablation: the steps from the wrap of issue 16 to the shipped one, each on the same alignments
+ABLATION = ("before", "before, exact landmarks", "before + NICP without landmarks", "prior 50/25/12 mm",
+            "prior + landmarks 2 mm", "prior without the eye margin", "after")
+
+
+def variant_options(wopts, variant: str):
+    """The wrap options of ``variant`` (``ABLATION``, "floor") from the shipping ones."""
+    from realy_build.core.nicp import NicpStage
+    from realy_build.core.shape_prior import PriorOptions
+    from realy_build.wrap import WRAP_STAGES
+
+    if variant.startswith("before"):  # issue 16's wrap: all of WRAP_STAGES at the pipeline's landmark weight
+        weight = wopts.stages[0].landmark_weight
+        wopts = replace(wopts, shape_prior=False, stages=tuple(replace(s, landmark_weight=weight) for s in WRAP_STAGES))
+        if variant == "before + NICP without landmarks":
+            free = tuple(NicpStage(stiffness=a, landmark_weight=0.0, epsilon=1e-9, max_steps=4)
+                         for a in (2.0, 1.0, 0.5, 0.25, 0.1))
+            wopts = replace(wopts, stages=wopts.stages + free)
+    elif variant == "prior 50/25/12 mm":
+        wopts = replace(wopts, prior=PriorOptions(scales_mm=(50.0, 25.0, 12.0), amplitudes_mm=(1.0, 1.0, 1.0)))
+    elif variant == "prior + landmarks 2 mm":
+        wopts = replace(wopts, prior_landmark_sd_mm=2.0)
+    elif variant == "prior without the eye margin":
+        wopts = replace(wopts, prior_eye_margin_mm=0.0)
+    return wopts
+
+
 def rewrap(options, sid: str, variant: str, exact: np.ndarray | None = None) -> np.ndarray:
-    """The scan keypoints (aligned frame) of the wrap ``variant`` on subject ``sid``'s alignment."""
+    """The scan keypoints (aligned frame) of the wrap ``variant`` on subject ``sid``'s alignment;
+    "floor" and "... exact landmarks" take the detector's points at their ``exact`` places."""
     from realy_build.core.geometry import SurfaceQuery
     from realy_build.pipeline_tasks import worker_state, wrap_inputs
-    from realy_build.wrap import wrap
+    from realy_build.wrap import make_prior, wrap
 
     state = worker_state()
     inputs, facial = state.template(options)
     w = wrap_inputs(options, sid)
-    wopts, landmarks = w.options, w.landmarks
-    if variant == "before":
-        wopts = replace(wopts, shape_prior=False)
-    elif variant == "floor":
-        landmarks = exact[w.use]
+    wopts = variant_options(w.options, variant)
+    landmarks = exact[w.use] if variant in ("floor", "before, exact landmarks") else w.landmarks
+    prior = make_prior(inputs.mesh, facial, inputs.mm_per_unit, wopts.prior) if wopts.shape_prior else None
     res = wrap(w.scan, inputs.mesh, None, w.sources, landmarks, facial, wopts, subject=sid, warn=lambda m: None,
-               prior=state.prior(options), template_mm_per_unit=inputs.mm_per_unit, masks=inputs.masks)
+               prior=prior, template_mm_per_unit=inputs.mm_per_unit, masks=inputs.masks)
     kp = inputs.keypoint_def.evaluate(res.retopo.vertices, res.retopo.faces)
     return SurfaceQuery(w.scan.vertices, w.scan.faces).closest(kp).points
 
@@ -144,15 +174,26 @@ def synthetic(args, work: Path) -> dict:
         exact_al = al["scale"] * exact_raw @ np.array(al["R"]).T + np.array(al["t"])
         kps = {"after": read_points(bench / "REALY_HIFI3D_keypoints" / f"{sid}.obj"),
                "before": rewrap(options, sid, "before"), "floor": rewrap(options, sid, "floor", exact_al)}
+        if int(sid) <= args.ablation:
+            for name in ABLATION:
+                if name not in kps:
+                    kps[name] = rewrap(options, sid, name, exact_al)
         for name, kp in kps.items():
-            errs[name].append(np.linalg.norm(to_raw(kp, al) - gt_raw, axis=1)[ev] * raw_mm)
+            errs.setdefault(name, []).append(np.linalg.norm(to_raw(kp, al) - gt_raw, axis=1)[ev] * raw_mm)
         u = json.loads((bench / "work" / sid / "wrap" / "keypoint_uncertainty.json").read_text())
         unc.append(np.asarray(u["uncertainty_mm"])[ev])
         checks.append([ev.index(c) for c in u["check"] if c in ev])
         print(f"  subject {sid}: median before {np.median(errs['before'][-1]):.3f}, after "
               f"{np.median(errs['after'][-1]):.3f}, floor {np.median(errs['floor'][-1]):.3f} mm", flush=True)
     out = {"subjects": len(subjects), "density": args.density, "seed": args.seed, "build_seconds": round(seconds, 1)}
-    for name, e in errs.items():
+    if args.ablation:
+        n = min(args.ablation, len(subjects))
+        out["ablation"] = {"subjects": n, **{name: {"median_mm": float(np.median(np.array(errs[name][:n]))),
+                                                    "p95_mm": float(np.quantile(np.array(errs[name][:n]), 0.95))}
+                                             for name in ABLATION}}
+    for name, e in list(errs.items()):
+        if name not in ("before", "after", "floor"):
+            continue
         a = np.array(e)
         out[name] = {"median_mm": float(np.median(a)), "p95_mm": float(np.quantile(a, 0.95)),
                      "max_mm": float(a.max()), "median_per_subject_mm": np.median(a, axis=1).round(4).tolist(),
@@ -213,6 +254,8 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--density", type=int, default=2)
     p.add_argument("--james", action="store_true", help="also the real scan james, textured and shaded")
+    p.add_argument("--ablation", type=int, default=0, metavar="N",
+                   help="also the wrap's steps from issue 16's to the shipped one, on the first N subjects")
     p.add_argument("--work", type=Path, default=Path("/tmp/realy_keypoint_accuracy"))
     p.add_argument("--out", type=Path)
     args = p.parse_args()
@@ -230,6 +273,12 @@ def main() -> int:
         r = syn[name]
         print(f"| {name} | {r['median_mm']:.3f} | {r['p95_mm']:.3f} | {r['max_mm']:.3f} | "
               f"{', '.join(f'{x:.3f}' for x in r['median_per_subject_mm'])} |")
+    if "ablation" in syn:
+        print(f"\nFrom the wrap of issue 16 to the shipped one, the first {syn['ablation']['subjects']} subjects:")
+        print("| wrap | median | p95 |\n|---|---:|---:|")
+        for name in ABLATION:
+            r = syn["ablation"][name]
+            print(f"| {name} | {r['median_mm']:.3f} | {r['p95_mm']:.3f} |")
     u = syn["uncertainty"]
     share = "-" if u["listed_share"] is None else f"{100 * u['listed_share']:.0f} %"
     print(f"\nUncertainty: Spearman {u['spearman']:.3f}; listed keypoints hold {share} of the error above "

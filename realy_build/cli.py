@@ -205,7 +205,10 @@ Wrap the template onto an aligned scan (S_H) to get S_L: the scan in the templat
 with the template's vertex order and UVs (realy_build/wrap.py). Landmark-guided non-rigid ICP
 (Amberg; the stiffness schedule as data in wrap.WRAP_STAGES) fits the template's facial region
 to the scan, rejecting correspondences that are far, whose normals disagree, or that land on the
-scan's boundary; the rest of the head follows smoothly. Laplacian editing then removes spikes.
+scan's boundary; the rest of the head follows smoothly. A fit of the whole template under a smooth
+deformation prior (core/shape_prior.py: a low-rank Gaussian process, point-to-plane) then decides
+where along the surface each vertex lies (the distance term cannot see sliding; the landmarks
+pull in their own noise). Laplacian editing then removes spikes.
 
 Scan landmarks: one 'x y z' row per template keypoint, in the template keypoints' order (.txt,
 .npy, or an OBJ of 'v' rows such as REALY_HIFI3D_keypoints/<id>.obj); NaN rows are left out

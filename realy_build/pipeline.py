@@ -15,7 +15,10 @@ Layout of BENCH::
     REALY_image/<id>/                the five views: <view>_rgb.png (1024 x 1024), _depth.exr, _mask.png,
                                      _camera.json, _light.json, views.json; crop512/ the 512 x 512 crops
     metrical_scale.txt               line k: mm per unit of subject k (nan for a subject not built)
-    work/<id>/{align,wrap,masks,render}/   each stage's outputs and stamp.json
+    work/<id>/{align,wrap,masks,render}/   each stage's outputs and stamp.json (wrap/keypoint_uncertainty.json:
+                                     each keypoint's uncertainty and those to check by hand)
+    refined/<id>.obj                 keypoints refined by hand (the add-on's Save Refinement): when there,
+                                     the masks stage publishes them (their content is part of its key)
     report/index.html, report/summary.json the quality report
 """
 
@@ -89,6 +92,16 @@ Dask: a LocalCluster of --workers processes with one thread each, or the running
 worker keeps its template, detector and Blender (loaded once) between tasks. A subject that fails gets
 its one-line error and the others go on (exit code 1 and a summary); a worker that dies in the
 middle of a task has its task run again on another.
+
+Keypoints to check: each subject's keypoints get an uncertainty (mm) in
+BENCH/work/<id>/wrap/keypoint_uncertainty.json and the summary; the report lists the evaluated ones
+above 0.35 mm ("check keypoints 7, 9 in Blender"). Keypoints refined by hand go into
+BENCH/refined/<id>.obj (85 'v x y z' rows in the benchmark's frame; the add-on's Save Refinement
+writes it): the next run re-runs that subject's masks stage only and publishes them.
+
+Partial scans: a scan that covers less than 95 % of a region's template area (one side of a face,
+a cut-off chin) fails with the covered fractions, unless --allow-partial: then it is built, flagged,
+and realy-eval names its partial regions.
 
 Report: BENCH/report/index.html (a static page: thumbnails, alignment residual, wrap error,
 flags, failures) and BENCH/report/summary.json.

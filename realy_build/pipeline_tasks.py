@@ -467,7 +467,7 @@ def wrap_inputs(options: PipelineOptions, subject_id: str) -> WrapInputs:
     from .align import AlignSettings, template_targets
     from .core.mesh import read_mesh
     from .core.nicp import NicpStage
-    from .wrap import WRAP_STAGES, WrapOptions
+    from .wrap import START_STAGES, WrapOptions
 
     state = worker_state()
     inputs, _ = state.template(options)
@@ -482,7 +482,7 @@ def wrap_inputs(options: PipelineOptions, subject_id: str) -> WrapInputs:
     dropped = int(targets.use.sum() - use.sum())
     if options.shaded:  # a shaded render has no eyebrows: the detector guesses them (template_keypoints)
         use[list(detector.brows)] = False
-    stages = tuple(NicpStage(**{**asdict(s), "landmark_weight": WRAP_LANDMARK_WEIGHT}) for s in WRAP_STAGES)
+    stages = tuple(NicpStage(**{**asdict(s), "landmark_weight": WRAP_LANDMARK_WEIGHT}) for s in START_STAGES)
     wopts = WrapOptions(mm_per_unit=float(doc["mm_per_unit"]), prewarp_smoothing=WRAP_PREWARP_SMOOTHING,
                         stages=stages, prior_landmark_sd_mm=None if options.shaded else TEXTURED_LANDMARK_SD_MM)
     return WrapInputs(scan, doc, targets.points[use], landmarks[use], use, dropped, int(targets.use.sum()), wopts)

@@ -70,8 +70,18 @@ from .core.sparse_solve import solve_spd
 # after the pre-warp a step changes X by less than Amberg's usual epsilon while the fit still
 # improves; BENCHMARKS.md, "Wrapping", has the measurements).
 WRAP_STAGES: tuple[NicpStage, ...] = tuple(
-    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=5) for a in (10.0, 5.0, 2.0, 1.0, 0.5))
+    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=3) for a in (10.0, 5.0, 2.0))
+#: The NICP that starts the shape-prior fit (the default): the stiff stages of WRAP_STAGES, three
+#: steps each. The fit decides the placement along the surface and the detail stages the fine
+#: surface, so a start within about a millimetre is all it needs (on 8 synthetic subjects the
+#: keypoints come out the same as after all of WRAP_STAGES, in half the time).
+START_STAGES: tuple[NicpStage, ...] = tuple(
+    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=3) for a in (10.0, 5.0, 2.0))
 
+
+#: After the shape-prior fit, the detail it does not follow: NICP without landmarks from the fitted
+#: template (BENCHMARKS.md "Keypoints on the scan": the real scan james's wrap error 0.21 -> 0.18 mm).
+DETAIL_STAGES: tuple[NicpStage, ...] = tuple(NicpStage(stiffness=a, epsilon=1e-9, max_steps=3) for a in (1.0, 0.5))
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +96,7 @@ MIN_LANDMARKS = 7
 
 @dataclass(frozen=True)
 class WrapOptions:
-    stages: tuple[NicpStage, ...] = WRAP_STAGES
+    stages: tuple[NicpStage, ...] = START_STAGES  # WRAP_STAGES without the shape-prior fit
     mm_per_unit: float = 1.0  # millimetres per scan unit (REALY's metrical scale for normalised scans)
     reject_distance_mm: float = 10.0
     reject_normal_deg: float = 60.0
@@ -111,6 +121,8 @@ class WrapOptions:
     prior_fit: FitOptions = FitOptions()
     prior_landmark_sd_mm: float | None = None
     prior_eye_margin_mm: float = 8.0  # no data term this close to the eyeball cavity (prior_data_vertices)
+    # after the shape-prior fit: NICP without landmarks for the detail the prior does not follow
+    detail_stages: tuple[NicpStage, ...] = DETAIL_STAGES
 
     def check(self) -> WrapOptions:
         """The options when every number is usable (type, finite, in range); else a one-line
@@ -450,7 +462,7 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     res = nicp(tv, template.faces, target, list(options.stages), landmark_indices=lmk_vertices, landmark_targets=lm,
                reject_factor=np.inf, reject_min_distance=np.inf, incremental=False, correspondence_filter=keep,
                solve_increment=True)
-    fit = None
+    fit = detail = None
     fitted_n = res.vertices
     if options.shape_prior:
         if prior is None:
@@ -469,6 +481,14 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
                           vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
                           landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped)
         fitted_n = fit.vertices
+        if options.detail_stages:
+            # the fine detail the smooth prior does not follow (a real face's lids, lips, wrinkles):
+            # NICP without landmarks from the fit, stiffness relative to it: a vertex on the surface
+            # is pulled along its normal only, so the placement along the surface stays the fit's
+            detail = nicp(fitted_n, template.faces, target, list(options.detail_stages), reject_factor=np.inf,
+                          reject_min_distance=np.inf, incremental=False, correspondence_filter=keep,
+                          solve_increment=True)
+            fitted_n = detail.vertices
     fitted = fitted_n * size + centre
     cleaned, spikes = remove_spikes(fitted, template.faces, template.vertices, options.spike_threshold,
                                     options.spike_rings)
@@ -498,7 +518,9 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             "last_step_mm": fit.last_step_mm, "rank": prior.rank, "variance_kept": prior.variance_fraction,
             "prior": asdict(options.prior), "fit": asdict(options.prior_fit),
             "landmark_sd_mm": options.prior_landmark_sd_mm, "eye_margin_mm": options.prior_eye_margin_mm,
-            "data_vertices": int(data_vertices.size)},
+            "data_vertices": int(data_vertices.size),
+            "detail_nicp": None if detail is None else {"steps": detail.steps,
+                                                        "stages": [asdict(st) for st in options.detail_stages]}},
         "spike_removal": spikes, "flipped_scan_normals": bool(flipped), "scan_components": n_comp,
         "facial_template_vertices": int(facial_v.sum()), "mm_per_unit": options.mm_per_unit,
         "seconds": round(time.perf_counter() - t0, 3),

@@ -148,7 +148,7 @@ class DeformationPrior:
 @dataclass(frozen=True)
 class FitOptions:
     sample_spacing_mm: float = 3.0  # the fitted template vertices, one per grid cell of this size
-    iterations: int = 12
+    iterations: int = 16  # on a real scan the fit still slides after 8 steps, and for the better (james: 2.1 -> 1.9 mm)
     tolerance_mm: float = 0.01  # stop when the fitted points moved less than this in a step (RMS)
     noise_mm: float = 0.05  # the smallest residual scale (a scanner's noise); the fit estimates its own above it
     reject_distance_mm: float = 5.0  # correspondences farther apart are dropped
@@ -284,8 +284,11 @@ def fit_surface(prior: DeformationPrior, faces: np.ndarray, init_vertices: np.nd
         delta = sla.cho_solve(factor, g - R * coef.T.ravel()).reshape(3, nb).T
         coef = coef + delta
         step_mm = float(np.sqrt(np.mean(np.sum((B @ delta) ** 2, axis=1))))
-        log.debug("shape-prior fit step %d: %.4f mm, residual %.4f mm, scale %.4f mm, %d correspondences", it,
-                  step_mm, residual, scale, n_kept)
+        if log.isEnabledFor(logging.DEBUG):
+            moved = np.linalg.norm(B @ delta, axis=1)
+            log.debug("shape-prior fit step %d: %.4f mm RMS (median %.4f, p95 %.4f), residual %.4f mm, scale %.4f "
+                      "mm, %d correspondences", it, step_mm, float(np.median(moved)), float(np.quantile(moved, 0.95)),
+                      residual, scale, n_kept)
         if step_mm < options.tolerance_mm:
             converged = True
             break
