@@ -204,6 +204,8 @@ def write_reports(save: Path, records: list[SubjectRecord], protocol: str, meta:
     """Write every summary file into ``save``; returns the summary."""
     save.mkdir(parents=True, exist_ok=True)
     summary = summarize(records)
+    noted = [r for r in records if r.status == "ok" and r.message]
+    summary["notes"] = {r.subject: r.message for r in noted}
     write_text_atomic(save / "REALY_error.txt", realy_error_txt(records))
     write_text_atomic(save / "results.csv", results_csv(records))
     write_text_atomic(save / "results.json", json.dumps(
@@ -214,10 +216,8 @@ def write_reports(save: Path, records: list[SubjectRecord], protocol: str, meta:
     failed = [r for r in records if r.status != "ok"]
     if failed:
         text += f"failed ({len(failed)}):\n" + "".join(f"  {r.message}\n" for r in failed)
-    noted = [r for r in records if r.status == "ok" and r.message]
     if noted:
         text += f"notes ({len(noted)}):\n" + "".join(f"  subject {r.subject}: {r.message}\n" for r in noted)
-    summary["notes"] = {r.subject: r.message for r in noted}
     write_text_atomic(save / "summary.txt", text)
     write_text_atomic(save / "summary.json", json.dumps(summary, indent=1) + "\n")
     if plots:

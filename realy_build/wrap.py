@@ -70,7 +70,7 @@ from .core.sparse_solve import solve_spd
 # after the pre-warp a step changes X by less than Amberg's usual epsilon while the fit still
 # improves; BENCHMARKS.md, "Wrapping", has the measurements).
 WRAP_STAGES: tuple[NicpStage, ...] = tuple(
-    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=3) for a in (10.0, 5.0, 2.0))
+    NicpStage(stiffness=a, landmark_weight=10.0, epsilon=1e-9, max_steps=5) for a in (10.0, 5.0, 2.0, 1.0, 0.5))
 #: The NICP that starts the shape-prior fit (the default): the stiff stages of WRAP_STAGES, three
 #: steps each. The fit decides the placement along the surface and the detail stages the fine
 #: surface, so a start within about a millimetre is all it needs (on 8 synthetic subjects the

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +65,7 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     assert "realy-build run: 2 of 2 built" in printed
     # the side-by-side table ends with the rankings on both benchmarks and a verdict
     assert "== ranking of the methods, best first" in printed and "verdict: the built benchmark ranks" in printed
-    assert printed.count(" truth: ") == 5  # four regions and "all"
+    assert len(re.findall(r"^ +truth: ", printed, flags=re.M)) == 5  # four regions and "all"
     bench = out / "benchmark"
     subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
     assert [Path(r["scan"]).name for r in subjects] == ["subject_01.obj", "zz_james.obj"]

@@ -376,3 +376,37 @@ def test_the_masks_stage_on_the_true_s_l_cuts_the_generator_s_regions(hifi3d, tm
         assert 0.97 * r < reach <= r  # the forehead reaches the disk's edge, and no farther
         beyond = np.linalg.norm(scan.vertices - kp[30], axis=1) > r
         assert beyond.sum() > 100  # the scan goes on past it: the disk did cut
+
+
+def test_region_coverage_tells_a_cut_off_scan_from_the_holes_a_face_scan_has(bench, hifi3d):
+    """A whole synthetic scan covers every region; one with the nostril and mouth openings cut away
+    (as real scans and other templates' synthetic scans have them) still does, for S_L beside a hole
+    lies on the scan; one with the face's left half cut away covers about half of each region, for
+    S_L past the cut lies beyond the scan's rim."""
+    from realy_build.core.face import face_frame
+    from realy_build.core.region_cut import MIN_REGION_COVERAGE, region_coverage
+
+    root, truths = bench
+    gt = root / "ground_truth" / "1"
+    scan, retopo = read_obj(gt / "scan.obj"), read_obj(gt / "retopo.obj")
+    kp = hifi3d.keypoint_def.evaluate(retopo.vertices, retopo.faces)
+    mm = float(np.loadtxt(root / "metrical_scale.txt", ndmin=1)[0])
+
+    def coverage(face_mask):
+        part, _ = scan.submesh(face_mask)
+        return region_coverage(part, SurfaceQuery(part.vertices, part.faces), retopo, hifi3d.masks, kp, mm)
+
+    whole = coverage(np.ones(scan.n_faces, dtype=bool))
+    assert min(whole.values()) > 0.995, whole
+    # only the scan under the four regions: every region's border is now the scan's rim
+    regions = np.zeros(retopo.n_faces, dtype=bool)
+    for name in REGIONS:
+        regions |= hifi3d.masks.region_faces(name)
+    on_retopo = SurfaceQuery(retopo.vertices, retopo.faces).closest(scan.vertices[scan.faces].mean(axis=1))
+    cut = coverage(regions[on_retopo.faces])
+    assert min(cut.values()) > 0.995, cut  # (counting S_L at the rim as uncovered: nose 0.992 on the whole scan)
+    # one side of the face
+    x = face_frame(kp).to_canonical(scan.vertices)[:, 0]
+    half = coverage((x < 0)[scan.faces].all(axis=1))
+    assert all(0.4 < c < 0.6 for c in half.values()), half  # measured 0.48-0.50
+    assert max(half.values()) < MIN_REGION_COVERAGE

@@ -120,6 +120,10 @@ def interior_vertices(retopo: Mesh, region_faces: np.ndarray) -> np.ndarray:
 
 #: a region is covered where the scan lies within this distance of S_L (mm), away from the scan's rim
 COVERAGE_DISTANCE_MM = 2.0
+#: a point of S_L whose closest scan point is on the scan's rim is covered when it lies no further
+#: than this (mm) past the rim along the scan's surface: S_L beside a hole the scan has on purpose
+#: (nostrils, mouth cavity cut away) lies on the scan, S_L beyond a cut-off edge lies past it
+RIM_OVERHANG_MM = 0.5
 #: a scan covering less of a region's template area than this is partial (one side of a face, a
 #: cut-off chin): a benchmark takes it only when told to (``realy-build run --allow-partial``)
 MIN_REGION_COVERAGE = 0.95
@@ -148,9 +152,11 @@ def partial_line(coverage: dict[str, float], minimum: float = MIN_REGION_COVERAG
 def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, retopo_keypoints: np.ndarray,
                     mm_per_unit: float | None = None) -> dict[str, float]:
     """Per region, the fraction of its area on S_L (inside the disk of step 4, the part REALY
-    compares) under which the scan lies: within :data:`COVERAGE_DISTANCE_MM` of S_L, on a triangle
-    away from the scan's rim and holes. A full face scan covers ~1.0 of every region; one side of a
-    face about half of each. ``mm_per_unit``: of both meshes (default: the outer eye corners of S_L's
+    compares) under which the scan lies: within :data:`COVERAGE_DISTANCE_MM` of S_L, and, where the
+    closest scan point is on a triangle at the scan's rim or a hole, no more than
+    :data:`RIM_OVERHANG_MM` past that rim along the scan's surface (the offset's part in the scan
+    triangle's plane). A full face scan covers ~1.0 of every region, its nostril and mouth holes
+    included; one side of a face about half of each. ``mm_per_unit``: of both meshes (default: the outer eye corners of S_L's
     keypoints taken as 90 mm apart)."""
     from .face import mm_per_unit_from_keypoints
     from .geometry import boundary_vertices
@@ -162,6 +168,9 @@ def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, r
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     in_disk = np.linalg.norm(centroid - retopo_keypoints[NOSE_TIP], axis=1) <= disk_radius(retopo_keypoints)
     rim = boundary_vertices(scan.faces, scan.n_vertices)[scan.faces].any(axis=1)
+    st = scan.vertices[scan.faces]
+    face_normal = np.cross(st[:, 1] - st[:, 0], st[:, 2] - st[:, 0])
+    face_normal /= np.maximum(np.linalg.norm(face_normal, axis=1, keepdims=True), 1e-300)
     out = {}
     for name in REGIONS:
         sel = np.flatnonzero(masks.region_faces(name) & in_disk)
@@ -169,7 +178,10 @@ def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, r
             out[name] = 0.0
             continue
         cp = scan_query.closest(centroid[sel])
-        covered = (cp.distances * mm <= COVERAGE_DISTANCE_MM) & ~rim[cp.faces]
+        offset = centroid[sel] - cp.points
+        normal = face_normal[cp.faces]
+        overhang = np.linalg.norm(offset - np.sum(offset * normal, axis=1, keepdims=True) * normal, axis=1)
+        covered = (cp.distances * mm <= COVERAGE_DISTANCE_MM) & (~rim[cp.faces] | (overhang * mm <= RIM_OVERHANG_MM))
         out[name] = float(area[sel][covered].sum() / area[sel].sum())
     return out
 
