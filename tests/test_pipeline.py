@@ -59,9 +59,14 @@ def _run(cmd: list[str], timeout: float = 900) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True, timeout=timeout)
 
 
-#: two runs' numbers agree this well (relative): the keypoints of two uninterrupted runs of one scan
-#: were 0.5 micrometres (6e-6 relative) apart, every other number closer
-TOLERANCE = 1e-4
+#: two runs' numbers agree this well (relative to a file's largest coordinate). The alignment's
+#: 10th-digit wobble (below) starts the wrap's fits on slightly different paths, and each stops once
+#: a step is below its tolerance (the shape-prior fit: 0.01 mm), so two runs of one scan end within
+#: about that of each other: S_L 0.0005 mm apart at the median vertex, 0.0126 mm at the worst
+#: (6e-5 relative), the keypoints 0.005 mm. Three times that worst case:
+TOLERANCE = 3e-4
+#: the share of a region's vertex indices (or counts) a borderline vertex may change between two runs
+INDEX_SHARE = 0.002
 
 
 def _numbers_close(a, b, rel: float) -> float:
@@ -76,6 +81,11 @@ def _numbers_close(a, b, rel: float) -> float:
         d = abs(a - b) / max(abs(a), abs(b), 1e-12)
         assert d <= rel, (a, b)
         return d
+    if type(a) is int and type(b) is int:
+        # a count of region vertices (transfer.json's steps) moves with a borderline vertex, as the
+        # index lists do (same_benchmark); small counts (steps, iterations) must agree exactly
+        assert abs(a - b) <= INDEX_SHARE * max(abs(a), abs(b)), (a, b)
+        return 0.0
     assert a == b
     return 0.0
 
@@ -113,7 +123,7 @@ def same_benchmark(a: Path, b: Path, ids) -> dict:
             d = _numbers_close(json.loads(pa.read_text()), json.loads(pb.read_text()), TOLERANCE)
         elif rel.endswith(".txt"):  # region vertex / face indices: a borderline vertex may change sides
             ia, ib = set(pa.read_text().split()), set(pb.read_text().split())
-            assert len(ia ^ ib) <= 0.002 * len(ia), f"{rel}: {len(ia ^ ib)} of {len(ia)} indices differ"
+            assert len(ia ^ ib) <= INDEX_SHARE * len(ia), f"{rel}: {len(ia ^ ib)} of {len(ia)} indices differ"
             stats["index_changes"] = stats.get("index_changes", 0) + len(ia ^ ib)
             d = 0.0
         elif rel.endswith(".obj"):
@@ -123,7 +133,7 @@ def same_benchmark(a: Path, b: Path, ids) -> dict:
             if va.shape == vb.shape and [x for x in la if x[:2] != "v "] == [x for x in lb if x[:2] != "v "]:
                 d = float(np.abs(va - vb).max() / np.abs(va).max())
             else:  # a region that gained or lost a borderline vertex (counted above)
-                assert abs(len(va) - len(vb)) <= 0.002 * len(va), rel
+                assert abs(len(va) - len(vb)) <= INDEX_SHARE * len(va), rel
                 d = 0.0
         else:
             raise AssertionError(f"{rel} differs")

@@ -156,8 +156,8 @@ def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, r
     closest scan point is on a triangle at the scan's rim or a hole, no more than
     :data:`RIM_OVERHANG_MM` past that rim along the scan's surface (the offset's part in the scan
     triangle's plane). A full face scan covers ~1.0 of every region, its nostril and mouth holes
-    included; one side of a face about half of each. ``mm_per_unit``: of both meshes (default: the outer eye corners of S_L's
-    keypoints taken as 90 mm apart)."""
+    included; one side of a face about half of each. ``mm_per_unit``: of both meshes (default: the
+    outer eye corners of S_L's keypoints taken as 90 mm apart)."""
     from .face import mm_per_unit_from_keypoints
     from .geometry import boundary_vertices
 
