@@ -529,8 +529,9 @@ def run_masks(args: argparse.Namespace) -> int:
         write_subject(out, subject, scan, result)
     counts = ", ".join(f"{r} {v.size}" for r, v in result.region_vertices.items())
     print(f"masks {subject}: {counts} scan vertices -> {args.out}")
-    if partial_line(result.coverage):
-        logging.getLogger("realy_build").warning("subject %s: %s", subject, partial_line(result.coverage))
+    partial = partial_line(result.coverage)
+    if partial:
+        logging.getLogger("realy_build").warning("subject %s: %s", subject, partial)
     return EXIT_OK
 
 

@@ -497,6 +497,8 @@ def evaluated_keypoints() -> tuple[int, ...]:
 
 
 def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
+    from realy_eval.protocol import available_keypoints
+
     from . import provenance
     from .core.fileio import write_text_atomic
     from .wrap import keypoint_uncertainty, plot_wrap_heatmap, wrap, write_wrap_outputs
@@ -514,7 +516,7 @@ def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
                                   "used": int(w.use.sum()), "dropped_by_alignment": w.dropped}
     write_wrap_outputs(result, folder)
     unc = keypoint_uncertainty(result, inputs.mesh, inputs.keypoint_def, w.options.mm_per_unit,
-                               candidates=[k for k in evaluated_keypoints() if k < len(inputs.keypoint_def)])
+                               candidates=available_keypoints(evaluated_keypoints(), len(inputs.keypoint_def)))
     if unc is not None:
         write_text_atomic(folder / UNCERTAINTY_FILE, json.dumps({"subject": subject.id, **unc.to_json(),
                                                                  "made_by": provenance()}, indent=1) + "\n")
@@ -524,12 +526,11 @@ def _wrap(options: PipelineOptions, subject: Subject, folder: Path) -> dict:
     r = result.report
     # landmarks the wrap could not use: rejected by the alignment's fit, or dropped by the wrap (on the
     # edge of a hole or of the scan, too far from it)
-    n_lm = w.n_targets
     n_wrap = int(r["landmark_error_mm"].get("n", w.use.sum()))
     return {"wrap_error_mm": r["wrap_error_mm"], "median_mm": r["median_mm"], "p95_mm": r["p95_mm"],
             "landmark_error_mm": r["landmark_error_mm"]["mean"], "flagged": bool(r["flagged"]),
-            "landmarks": n_lm, "landmarks_used": n_wrap,
-            "landmarks_dropped": n_lm - n_wrap, "warnings": warnings[:5],
+            "landmarks": w.n_targets, "landmarks_used": n_wrap,
+            "landmarks_dropped": w.n_targets - n_wrap, "warnings": warnings[:5],
             "keypoint_uncertainty_mm": None if unc is None else np.round(unc.uncertainty_mm, 4).tolist(),
             "check_keypoints": None if unc is None else [int(k) for k in unc.check]}
 

@@ -49,7 +49,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +57,7 @@ import scipy.sparse as sp
 
 from . import provenance
 from .core.errors import InputError
+from .core.figure import face_normals
 from .core.geometry import SurfaceQuery, boundary_vertices, grow_rings, vertex_adjacency, vertex_normals
 from .core.mesh import Mesh
 from .core.nicp import NicpStage, nicp
@@ -252,9 +253,7 @@ def keypoint_uncertainty(result: WrapResult, template: Mesh, keypoint_def, mm_pe
         return None
     cov = result.fit.point_covariance(template.faces, keypoint_def.triangles, keypoint_def.weights)
     v = result.retopo.vertices
-    tri = v[template.faces[keypoint_def.triangles]]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    n = face_normals(v, template.faces[keypoint_def.triangles])
     along_normal = np.einsum("ki,kij,kj->k", n, cov, n)
     sd = np.sqrt(np.maximum(np.trace(cov, axis1=1, axis2=2) - along_normal, 0.0))
     before = keypoint_def.evaluate(result.nicp_vertices, template.faces)
@@ -465,18 +464,15 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
     fit = detail = None
     fitted_n = res.vertices
     if options.shape_prior:
+        template_mm = template_mm_per_unit or options.mm_per_unit
         if prior is None:
-            prior = make_prior(template, facial_faces, template_mm_per_unit or options.mm_per_unit, options.prior)
+            prior = make_prior(template, facial_faces, template_mm, options.prior)
         landmark_rows = landmark_targets = None
-        if options.prior_landmark_sd_mm is not None:
-            landmark_rows, landmark_targets = prior.rows(lmk_vertices), lm
         fit_options = options.prior_fit
         if options.prior_landmark_sd_mm is not None:
-            from dataclasses import replace
-
+            landmark_rows, landmark_targets = prior.rows(lmk_vertices), lm
             fit_options = replace(fit_options, landmark_sd_mm=options.prior_landmark_sd_mm)
-        data_vertices = prior_data_vertices(template, facial_faces, masks, template_mm_per_unit or options.mm_per_unit,
-                                            options.prior_eye_margin_mm)
+        data_vertices = prior_data_vertices(template, facial_faces, masks, template_mm, options.prior_eye_margin_mm)
         fit = fit_surface(prior, template.faces, res.vertices, data_vertices, target.query,
                           vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
                           landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped)

@@ -159,6 +159,7 @@ def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, r
     included; one side of a face about half of each. ``mm_per_unit``: of both meshes (default: the
     outer eye corners of S_L's keypoints taken as 90 mm apart)."""
     from .face import mm_per_unit_from_keypoints
+    from .figure import face_normals
     from .geometry import boundary_vertices
 
     mm = float(mm_per_unit) if mm_per_unit else mm_per_unit_from_keypoints(retopo_keypoints)
@@ -168,9 +169,7 @@ def region_coverage(scan: Mesh, scan_query: SurfaceQuery, retopo: Mesh, masks, r
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     in_disk = np.linalg.norm(centroid - retopo_keypoints[NOSE_TIP], axis=1) <= disk_radius(retopo_keypoints)
     rim = boundary_vertices(scan.faces, scan.n_vertices)[scan.faces].any(axis=1)
-    st = scan.vertices[scan.faces]
-    face_normal = np.cross(st[:, 1] - st[:, 0], st[:, 2] - st[:, 0])
-    face_normal /= np.maximum(np.linalg.norm(face_normal, axis=1, keepdims=True), 1e-300)
+    face_normal = face_normals(scan.vertices, scan.faces)
     out = {}
     for name in REGIONS:
         sel = np.flatnonzero(masks.region_faces(name) & in_disk)
