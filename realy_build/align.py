@@ -717,6 +717,7 @@ def write_outputs(result: AlignResult, scan: Mesh, scan_path: Path, template, ou
             "metrical_scale_note": "millimetres per unit of the aligned space = scan_mm_per_unit / scale",
             "scan_mm_per_unit": settings.scan_mm_per_unit,
             "template_mm_per_unit": t_mm, "template_mm_per_unit_source": t_mm_src,
+            "template_rescaled": template.rescaled,  # REALY space = the template file x this (data.in_realy_space)
             "converged": result.converged, "start": result.start,
             "detector": settings.detector, "detector_version": result.detector_version,
             "correspondence": result.targets.source, "shaded": settings.shaded,

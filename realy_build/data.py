@@ -6,6 +6,16 @@
 * ``"menpo3d"``: the mean face ``template.ply`` + 68 iBUG landmarks ``template.ljson`` shipped in the
   menpo3d 0.8.6 source package (BSD-3). :func:`menpo3d_data_dir` fetches it once into a cache.
 * a path to an OBJ/PLY plus a keypoint file (REALY barycentric JSON, vertex indices, or ``x y z`` rows).
+
+Units. Every template is used in REALY's normalised scan space, about :data:`REALY_UNIT_MM` mm per
+unit: REALY's protocol has constants in scan units (the correspondence rejection floor of one unit,
+the bICP stiffness, the rICP tolerance), tuned on REALY's scans, so a benchmark built or generated in
+micrometres or millimetres measures something else (issue 25: menpo3d's micrometres moved a built
+benchmark's nose mean by 3x). A template whose outer eye corners give a mm per unit more than
+:data:`REALY_UNIT_TOLERANCE` times away from REALY's is scaled about the origin until they give
+exactly :data:`REALY_UNIT_MM` (HIFI3D's 9.27 units); its known mm per unit, if any, is scaled with
+it. HIFI3D stays as it is. The rule reads only the geometry, so a template loaded by name or from
+its files comes out the same.
 """
 
 from __future__ import annotations
@@ -40,6 +50,13 @@ ENV_CACHE = "REALY_CACHE"
 #: eye-corner distance (iBUG 36-45) of template.ljson is 87,292 units, i.e. 87.3 mm at 1e-3 mm per
 #: unit, inside the adult range (~85-100 mm); the face is ~150,000 units (150 mm) wide.
 MENPO3D_MM_PER_UNIT = 1e-3
+
+#: millimetres per unit of REALY's normalised scan space: HIFI3D's outer eye corners (iBUG 36, 45)
+#: are 9.27 units apart, 90 mm (:data:`realy_build.core.face.OUTER_EYE_DISTANCE_MM`) / 9.27; REALY's
+#: metrical scales of its 100 subjects are 8.5-9.9 mm per unit
+REALY_UNIT_MM = 9.71
+#: a template within this factor of :data:`REALY_UNIT_MM` keeps its own frame
+REALY_UNIT_TOLERANCE = 2.0
 
 # --------------------------------------------------------------------------------------- menpo3d
 
@@ -220,6 +237,20 @@ class Template:
     keypoint_def: BarycentricKeypoints | None
     name: str
     mm_per_unit: float | None  # millimetres per mesh unit, when known
+    rescaled: float = 1.0  # the factor its file's coordinates were multiplied by (:func:`in_realy_space`)
+
+
+def in_realy_space(template: Template) -> Template:
+    """``template`` in REALY's normalised scan space (the module's "Units"): unchanged when the mm
+    per unit its outer eye corners give is within :data:`REALY_UNIT_TOLERANCE` of
+    :data:`REALY_UNIT_MM`, otherwise scaled about the origin until it is exactly that (the keypoint
+    definition, being barycentric, and the vertex order are unchanged)."""
+    k = mm_per_unit_from_keypoints(template.keypoints) / REALY_UNIT_MM
+    if 1.0 / REALY_UNIT_TOLERANCE <= k <= REALY_UNIT_TOLERANCE:
+        return template
+    mesh = template.mesh.copy(np.asarray(template.mesh.vertices, dtype=np.float64) * k)
+    return Template(mesh, np.asarray(template.keypoints, dtype=np.float64) * k, template.keypoint_def, template.name,
+                    template.mm_per_unit / k if template.mm_per_unit else None, template.rescaled * k)
 
 
 def keypoints_on_surface(mesh: Mesh, points: np.ndarray) -> BarycentricKeypoints:
@@ -258,7 +289,13 @@ def _read_template_keypoints(mesh: Mesh, path: Path) -> tuple[np.ndarray, Baryce
 
 def load_template(name_or_path: str | Path, realy_data: str | Path | None = None,
                   keypoints: str | Path | None = None, cache_dir: str | Path | None = None) -> Template:
-    """``"hifi3d"`` (needs ``realy_data``), ``"menpo3d"``, or a mesh path with a ``keypoints`` file."""
+    """``"hifi3d"`` (needs ``realy_data``), ``"menpo3d"``, or a mesh path with a ``keypoints`` file,
+    in REALY's normalised scan space (:func:`in_realy_space`)."""
+    return in_realy_space(_load_template(name_or_path, realy_data, keypoints, cache_dir))
+
+
+def _load_template(name_or_path: str | Path, realy_data: str | Path | None, keypoints: str | Path | None,
+                   cache_dir: str | Path | None) -> Template:
     key = str(name_or_path).lower()
     if key == "hifi3d":
         if realy_data is None:
@@ -353,7 +390,7 @@ def load_template_inputs(template: str | Path, template_keypoints: str | Path | 
         try:
             kdef = read_keypoint_definition(path, mesh.faces)
         except InputError:
-            kdef = keypoints_on_surface(mesh, read_points(path))
+            kdef = keypoints_on_surface(mesh, read_points(path) * tpl.rescaled)  # the file's own units
     elif kdef is None:
         kdef = keypoints_on_surface(mesh, np.asarray(tpl.keypoints, dtype=np.float64))
     kdef.check_topology(mesh.n_faces, path=template_keypoints)

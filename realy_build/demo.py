@@ -20,8 +20,8 @@ ground truth.
 
 Template: REALY's HIFI3D when --realy-data points at REALY's public data/ folder (or REALY_DATA
 is set); otherwise the menpo3d mean face (68 keypoints), fetched once from PyPI into a cache.
-The menpo3d template is in micrometres; the demo rescales it to REALY's normalised space
-(about 9.7 mm per unit, as HIFI3D), where the evaluation's thresholds were tuned.
+The menpo3d template is in micrometres; like every template it is used in REALY's normalised
+space (about 9.7 mm per unit, as HIFI3D), where the evaluation's thresholds were tuned.
 
 The raw scans: N synthetic scans of the template (realy-build synth: each in a random frame and
 scale, untextured) and the sample scan james (menpo3d's textured head scan, in millimetres) in a
@@ -86,8 +86,6 @@ def side_by_side(truth: dict[str, dict[str, float]], built: dict[str, dict[str, 
     return "\n".join(lines) + "\n"
 
 
-#: mm per unit of REALY's normalised scan space for the HIFI3D template (from its outer eye corners)
-DEMO_MM_PER_UNIT = 9.71
 #: exit codes of a step that was stopped (Ctrl-C, SIGTERM): the demo stops too
 STOPPED = (130, 143)
 
@@ -184,11 +182,9 @@ def run_demo(args: argparse.Namespace) -> int:
     check_benchmark_root(truth, "--out's truth/")
     print(f"demo: template {template}" + (f" from {realy_data}" if realy_data else " (menpo3d 0.8.6 data, cached)"))
     inputs = load_template_inputs(template, None, realy_data, None)
-    mesh = inputs.mesh
-    if inputs.known_mm_per_unit is not None:  # menpo3d: micrometres -> REALY's normalised units
-        mesh = mesh.copy(mesh.vertices * (inputs.known_mm_per_unit / DEMO_MM_PER_UNIT))
+    mesh = inputs.mesh  # in REALY's normalised space (realy_build.data.in_realy_space)
     density = args.density or (2 if template == "hifi3d" else 1)
-    options = SynthOptions(density=density, mm_per_unit=DEMO_MM_PER_UNIT if inputs.known_mm_per_unit else None)
+    options = SynthOptions(density=density, mm_per_unit=inputs.known_mm_per_unit)
 
     def masks_files(stage: Path, truths) -> None:
         save_template_masks(inputs.masks, stage / "template_masks")

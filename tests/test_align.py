@@ -25,6 +25,7 @@ import pytest
 from realy_build import align as A
 from realy_build.core.camera import intrinsics, look_at
 from realy_build.core.errors import InputError
+from realy_build.core.face import mm_per_unit_from_keypoints
 from realy_build.core.geometry import SurfaceQuery
 from realy_build.core.mesh import Mesh
 from realy_build.core.obj import read_obj, write_obj
@@ -282,7 +283,7 @@ def test_mediapipe_calibration_puts_its_points_where_the_template_keypoints_are(
     det = get_detector("mediapipe")
     kdef, source = A.calibrate(template, det, A.AlignSettings(), cache_dir=tmp_path)
     pts = kdef.evaluate(template.mesh.vertices, template.mesh.faces)
-    mm = 1e-3  # menpo3d template units are micrometres
+    mm = template.mm_per_unit or mm_per_unit_from_keypoints(template.keypoints)  # REALY's normalised units
     pairs = {33: 36, 263: 45, 61: 48, 291: 54}
     errs = {m: float(np.linalg.norm(pts[m] - template.keypoints[i]) * mm) for m, i in pairs.items()}
     print("mediapipe calibration vs template keypoints (mm): " + ", ".join(f"{m}->{pairs[m]} {e:.1f}"
@@ -357,21 +358,19 @@ def test_synthetic_subjects_recover_their_known_transform(tmp_path, mp_session):
     """Subjects of the foundation generator (menpo3d template, face-only scans without texture,
     hence shaded): scan_raw.obj = raw(scan.obj) with raw known; the recovered transform composed
     with raw should be the identity up to the subject's shape difference from the template."""
-    from realy_build.data import Template, load_template_inputs
-    from realy_build.demo import DEMO_MM_PER_UNIT
+    from realy_build.data import load_template_inputs
     from realy_build.synth import SynthOptions, generate_benchmark
 
     try:
         inputs = load_template_inputs("menpo3d", None, None, None)
     except Exception as exc:  # pragma: no cover - offline
         pytest.skip(f"menpo3d data unavailable ({exc})")
-    k = inputs.known_mm_per_unit / DEMO_MM_PER_UNIT
-    mesh = inputs.mesh.copy(inputs.mesh.vertices * k)
+    mesh = inputs.mesh  # the micrometres in REALY's normalised space
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         truths = generate_benchmark(mesh, inputs.keypoint_def, inputs.masks, tmp_path / "bench", 3, 7,
-                                    SynthOptions(density=1, mm_per_unit=DEMO_MM_PER_UNIT), template_name="menpo3d",
-                                    progress=False)
-    tpl = Template(mesh, inputs.keypoints * k, inputs.keypoint_def, "menpo3d-demo-units", DEMO_MM_PER_UNIT)
+                                    SynthOptions(density=1, mm_per_unit=inputs.known_mm_per_unit),
+                                    template_name="menpo3d", progress=False)
+    tpl = inputs.template
     rows = []
     for t in truths:
         gt_dir = tmp_path / "bench" / "ground_truth" / t.subject_id

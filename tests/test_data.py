@@ -12,11 +12,12 @@ import pytest
 
 from realy_build import data
 from realy_build.core.errors import InputError
+from realy_build.core.face import mm_per_unit_from_keypoints
 from realy_build.core.keypoints import read_ljson
 from realy_build.core.mesh import Mesh
 from realy_build.core.obj import read_obj
 from realy_build.core.ply import read_ply, write_ply
-from realy_build.data import MENPO3D_FILES, load_template, menpo3d_data_dir
+from realy_build.data import MENPO3D_FILES, REALY_UNIT_MM, load_template, load_template_inputs, menpo3d_data_dir
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
 
@@ -314,6 +315,36 @@ def test_load_menpo3d_template(menpo_dir, monkeypatch):
     assert np.median(dist_mm) < 2.0 and dist_mm.max() < 10.0  # landmarks lie on/near the surface
 
 
+def test_every_template_is_used_in_realy_space(menpo_dir, monkeypatch, tmp_path, realy_dir):
+    """menpo3d's micrometres and HIFI3D written in millimetres both come in with their outer eye
+    corners at REALY's 9.71 mm per unit, shape and keypoints unchanged, menpo3d's known units kept;
+    loaded by name or from its files, menpo3d is the same mesh; HIFI3D itself is left as it is."""
+    monkeypatch.setenv("REALY_MENPO3D_DATA", str(menpo_dir))
+    raw = read_ply(menpo_dir / "template.ply")
+    t = load_template("menpo3d")
+    assert mm_per_unit_from_keypoints(t.keypoints) == pytest.approx(REALY_UNIT_MM, rel=1e-12)
+    assert t.rescaled == pytest.approx(90.0 / 87_292.0 / REALY_UNIT_MM, rel=1e-4)  # template.ljson's eye corners
+    np.testing.assert_allclose(t.mesh.vertices, raw.vertices * t.rescaled, rtol=1e-12)
+    eye_mm = np.linalg.norm(t.keypoints[45] - t.keypoints[36]) * t.mm_per_unit
+    assert eye_mm == pytest.approx(87.292, abs=0.01)  # its 87,292 micrometres, still
+    np.testing.assert_allclose(t.keypoint_def.evaluate(t.mesh.vertices, t.mesh.faces),
+                               t.keypoint_def.evaluate(raw.vertices, raw.faces) * t.rescaled, rtol=1e-9)
+    f = load_template(menpo_dir / "template.ply", keypoints=menpo_dir / "template.ljson")
+    assert np.array_equal(f.mesh.vertices, t.mesh.vertices) and f.mm_per_unit is None
+    h = load_template("hifi3d", realy_data=realy_dir)
+    assert h.rescaled == 1.0 and 0.5 < mm_per_unit_from_keypoints(h.keypoints) / REALY_UNIT_MM < 2.0
+    write_ply(tmp_path / "mm.ply", Mesh(h.mesh.vertices * REALY_UNIT_MM, h.mesh.faces))
+    np.savetxt(tmp_path / "mm.txt", h.keypoints * REALY_UNIT_MM)
+    m = load_template(tmp_path / "mm.ply", keypoints=tmp_path / "mm.txt")
+    assert m.mm_per_unit is None and mm_per_unit_from_keypoints(m.keypoints) == pytest.approx(REALY_UNIT_MM, rel=1e-12)
+    k = mm_per_unit_from_keypoints(h.keypoints) / REALY_UNIT_MM  # HIFI3D's own frame to within its estimate
+    np.testing.assert_allclose(m.mesh.vertices, h.mesh.vertices * k, rtol=1e-6, atol=1e-6)  # PLY's float32
+    # a named template's keypoints given as points are read in the file's own units
+    np.savetxt(tmp_path / "menpo_kp.txt", read_ljson(menpo_dir / "template.ljson"))  # micrometres
+    o = load_template_inputs("menpo3d", tmp_path / "menpo_kp.txt")
+    np.testing.assert_allclose(o.keypoints, load_template_inputs("menpo3d").keypoints, atol=1e-6)
+
+
 def test_load_hifi3d_template(realy_dir):
     t = load_template("hifi3d", realy_data=realy_dir)
     assert t.mesh.n_vertices == 20_481 and t.mesh.n_faces == 40_832
@@ -338,7 +369,8 @@ def test_load_template_from_paths(tmp_path, realy_dir):
     idx = np.arange(0, 680, 10)
     np.savetxt(tmp_path / "idx.txt", idx, fmt="%d")
     t4 = load_template(tmp_path / "tpl.ply", keypoints=tmp_path / "idx.txt")
-    np.testing.assert_allclose(t4.keypoints, t.mesh.vertices[idx], atol=1e-5)
+    # (these 68 'keypoints' put the eye corners anywhere: the template is rescaled by their estimate)
+    np.testing.assert_allclose(t4.keypoints, t.mesh.vertices[idx] * t4.rescaled, atol=1e-5)
     np.savetxt(tmp_path / "bad_idx.txt", [1, 2, 10**7], fmt="%d")
     with pytest.raises(InputError, match="out of range"):
         load_template(tmp_path / "tpl.ply", keypoints=tmp_path / "bad_idx.txt")

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from realy_build.data import load_template
 from realy_eval.protocol import REGIONS
 
 ANCHORS = Path(__file__).resolve().parents[2] / "shared" / "anchors"
@@ -76,7 +77,9 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     align = json.loads((bench / "work" / "2" / "align" / "alignment.json").read_text())
     assert align["converged"] and (bench / "work" / "2" / "align" / "frontal.png").is_file()
     assert align["iterations"][-1]["median_residual_mm"] < 5.0
-    assert abs(align["mm_per_unit"] * 933.0 - 1) < 0.05  # 933 template units per james mm (tests/test_align.py)
+    # 933 of menpo3d's micrometre units per james mm (james is 0.933x the template's size), in the
+    # template's REALY units (realy_build.data.in_realy_space) 933 x rescaled per mm
+    assert abs(align["mm_per_unit"] * 933.0 * load_template("menpo3d").rescaled - 1) < 0.05
     report = json.loads((bench / "work" / "2" / "wrap" / "wrap_report.json").read_text())
     print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")
     assert report["wrap_error_mm"] < 0.2 and not report["flagged"]
