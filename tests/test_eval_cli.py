@@ -401,9 +401,30 @@ def test_region_workers_out_of_range_is_a_usage_error(synth_bench, tmp_path, cap
         assert not (tmp_path / f"out{bad}").exists()
 
 
+#: realy-eval whose forked region processes wait, before their first region, while the file
+#: argv[1] exists (after touching ``entered-<pid>`` beside it): the test kills one that is certainly
+#: holding work of subject 1, however loaded the machine (a kill timed by polling could land after
+#: both subjects were done: it did once, under twice the machine's load, exit 0)
+HELD_REGIONS = """
+import os, sys, time
+from pathlib import Path
+import realy_eval.pipeline as pipeline
+from realy_eval.cli import main
+hold, parent, evaluate = Path(sys.argv[1]), os.getpid(), pipeline._evaluate_region
+def held(*args, **kwargs):
+    if os.getpid() != parent and hold.exists():
+        (hold.parent / f"entered-{os.getpid()}").touch()
+        while hold.exists():
+            time.sleep(0.01)
+    return evaluate(*args, **kwargs)
+pipeline._evaluate_region = held
+sys.exit(main(sys.argv[2:]))
+"""
+
+
 @pytest.mark.slow
 def test_a_killed_region_process_fails_its_subject_and_the_next_gets_new_ones(synth_bench, tmp_path):
-    """SIGKILL to the region process while subject 1 is evaluated: subject 1 fails with one line
+    """SIGKILL to a region process while it holds work of subject 1: subject 1 fails with one line
     naming it and what happened, subject 2 is evaluated with new region processes, exit code 1."""
     import os
     import signal
@@ -413,28 +434,21 @@ def test_a_killed_region_process_fails_its_subject_and_the_next_gets_new_ones(sy
 
     preds = copy_predictions(synth_bench.predictions, tmp_path / "pred", {"1": "1", "2": "2"})
     save = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "realy_eval.cli", *synth_bench.args(preds), "--save", str(save),
-                             "--region_workers", "2", "--quiet", *FAST], stdout=subprocess.PIPE,
+    hold = tmp_path / "held" / "hold"
+    hold.parent.mkdir()
+    hold.touch()
+    proc = subprocess.Popen([sys.executable, "-c", HELD_REGIONS, str(hold), *synth_bench.args(preds), "--save",
+                             str(save), "--region_workers", "2", "--quiet", *FAST], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
-
-    def forks() -> list[str]:  # children with the command's own command line (not a git run at import)
-        try:
-            me = Path(f"/proc/{proc.pid}/cmdline").read_bytes()
-            return [k for k in children.read_text().split() if Path(f"/proc/{k}/cmdline").read_bytes() == me]
-        except OSError:
-            return []
-
-    killed = None
     deadline = time.monotonic() + 120
-    while killed is None and proc.poll() is None and time.monotonic() < deadline:
-        kids = forks()
-        if kids:
-            killed = int(kids[0])
-            os.kill(killed, signal.SIGKILL)
-        time.sleep(0.005)
+    entered = []
+    while not entered and proc.poll() is None and time.monotonic() < deadline:
+        entered = sorted(hold.parent.glob("entered-*"))
+        time.sleep(0.01)
+    assert entered, "no region process took work of subject 1"
+    os.kill(int(entered[0].name.split("-")[1]), signal.SIGKILL)
+    hold.unlink()  # the next subject's processes work
     out, err = proc.communicate(timeout=300)
-    assert killed is not None, "no region process appeared"
     assert proc.returncode == 1, err
     failed = [line for line in err.splitlines() if line.startswith("realy-eval: failed:")]
     assert failed == [f"realy-eval: failed: subject 1: {preds / '1.obj'}: a region process stopped (killed, out of "
