@@ -77,9 +77,13 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     align = json.loads((bench / "work" / "2" / "align" / "alignment.json").read_text())
     assert align["converged"] and (bench / "work" / "2" / "align" / "frontal.png").is_file()
     assert align["iterations"][-1]["median_residual_mm"] < 5.0
-    # 933 of menpo3d's micrometre units per james mm (james is 0.933x the template's size), in the
-    # template's REALY units (realy_build.data.in_realy_space) 933 x rescaled per mm
-    assert abs(align["mm_per_unit"] * 933.0 * load_template("menpo3d").rescaled - 1) < 0.05
+    # james aligned to the template's file is 1/933 mm per (micrometre) unit; the template, and so the
+    # aligned frame, is in REALY's units (realy_build.data.in_realy_space): 1 / (933 x rescaled)
+    rescaled = load_template("menpo3d").rescaled
+    assert align["template_rescaled"] == rescaled and abs(align["mm_per_unit"] * 933.0 * rescaled - 1) < 0.05
+    # the benchmark is in REALY's normalised space (REALY's own subjects: 8.5-9.9 mm per unit), not in
+    # micrometres, where REALY's 1-unit constants measured something else (issue 25)
+    assert all(7.0 < m < 13.0 for m in np.loadtxt(bench / "metrical_scale.txt")[:2])
     report = json.loads((bench / "work" / "2" / "wrap" / "wrap_report.json").read_text())
     print(f"\njames wrap error {report['wrap_error_mm']:.4f} mm (median {report['median_mm']:.4f})")
     assert report["wrap_error_mm"] < 0.2 and not report["flagged"]
