@@ -340,8 +340,7 @@ class _ScanTarget:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         self.query = SurfaceQuery(vertices, faces)
-        fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-        self.face_normals = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        self.face_normals = face_normals(vertices, faces)
         self.boundary_face = boundary_vertices(faces, vertices.shape[0])[faces].any(axis=1)
         self.last = None
 
