@@ -84,7 +84,7 @@ def to_raw(points: np.ndarray, alignment: dict) -> np.ndarray:
 
 #: --ablation: the steps from the wrap of issue 16 to the shipped one, each on the same alignments
 ABLATION = ("before", "before, exact landmarks", "before + NICP without landmarks", "prior 50/25/12 mm",
-            "prior + landmarks 2 mm", "prior without the eye margin", "after")
+            "prior + landmarks 2 mm", "prior without the eye margin", "prior, the mouth at 3 mm", "after")
 
 
 def variant_options(wopts, variant: str):
@@ -104,6 +104,8 @@ def variant_options(wopts, variant: str):
         wopts = replace(wopts, prior=PriorOptions(scales_mm=(50.0, 25.0, 12.0), amplitudes_mm=(1.0, 1.0, 1.0)))
     elif variant == "prior + landmarks 2 mm":
         wopts = replace(wopts, prior_landmark_sd_mm=2.0)
+    elif variant == "prior, the mouth at 3 mm":
+        wopts = replace(wopts, prior_fine_regions=())
     elif variant == "prior without the eye margin":
         wopts = replace(wopts, prior_eye_margin_mm=0.0)
     return wopts

@@ -49,7 +49,7 @@ STAGES = ("align", "wrap", "masks", "render")
 UPSTREAM = {"align": (), "wrap": ("align",), "masks": ("align", "wrap"), "render": ("align",)}
 #: bumped when a stage's code changes what it writes: older outputs are then out of date (align 2:
 #: a template far from REALY's units is aligned to in REALY's space, realy_build.data.in_realy_space)
-STAGE_VERSION = {"align": 2, "wrap": 3, "masks": 2, "render": 1}
+STAGE_VERSION = {"align": 2, "wrap": 4, "masks": 2, "render": 1}
 STAMP = "stamp.json"
 #: work/<id>/wrap/: the keypoints' uncertainty (wrap.KeypointUncertainty as JSON)
 UNCERTAINTY_FILE = "keypoint_uncertainty.json"

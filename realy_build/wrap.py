@@ -121,6 +121,8 @@ class WrapOptions:
     prior: PriorOptions = PriorOptions()
     prior_fit: FitOptions = FitOptions()
     prior_landmark_sd_mm: float | None = None
+    # the template regions whose data the fit samples at prior_fit.fine_spacing_mm (missing masks: none)
+    prior_fine_regions: tuple[str, ...] = ("mouth",)
     prior_eye_margin_mm: float = 8.0  # no data term this close to the eyeball cavity (prior_data_vertices)
     # after the shape-prior fit: NICP without landmarks for the detail the prior does not follow
     detail_stages: tuple[NicpStage, ...] = DETAIL_STAGES
@@ -176,6 +178,19 @@ def prior_data_vertices(template: Mesh, facial_faces: np.ndarray, masks, templat
 
     d = cKDTree(template.vertices[np.asarray(eyes, dtype=np.int64)]).query(template.vertices[fv])[0]
     return fv[d * template_mm_per_unit > eye_margin_mm]
+
+
+def _median_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The median length of the triangles' edges (each edge once per triangle side)."""
+    v = vertices[faces]
+    return float(np.median(np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2)))
+
+
+def _region_vertices(masks, regions: tuple[str, ...]) -> np.ndarray | None:
+    """The template vertices of ``regions`` (``masks.regions``; None when there are no masks)."""
+    have = getattr(masks, "regions", None) or {}
+    picked = [np.asarray(have[r], dtype=np.int64) for r in regions if r in have]
+    return np.unique(np.concatenate(picked)) if picked else None
 
 
 #: the priors made in this process, newest last (a batch wraps many scans onto one template)
@@ -472,9 +487,15 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             landmark_rows, landmark_targets = prior.rows(lmk_vertices), lm
             fit_options = replace(fit_options, landmark_sd_mm=options.prior_landmark_sd_mm)
         data_vertices = prior_data_vertices(template, facial_faces, masks, template_mm, options.prior_eye_margin_mm)
+        # the fine sampling only as fine as the scan: finer than its triangles it adds no information
+        # and outweighs the prior (james, 4.4 mm triangles: shaded mouth 1.81 -> 2.58 mm at 2 mm)
+        scan_edge_mm = _median_edge(sv, scan.faces) * mm
+        fit_options = replace(fit_options, fine_spacing_mm=float(np.clip(scan_edge_mm, fit_options.fine_spacing_mm,
+                                                                          fit_options.sample_spacing_mm)))
         fit = fit_surface(prior, template.faces, res.vertices, data_vertices, target.query,
                           vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
-                          landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped)
+                          landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped,
+                          fine_vertices=_region_vertices(masks, options.prior_fine_regions))
         fitted_n = fit.vertices
         if options.detail_stages:
             # the fine detail the smooth prior does not follow (a real face's lids, lips, wrinkles):
@@ -511,7 +532,8 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             "iterations": fit.iterations, "converged": fit.converged, "residual_mm": fit.residual_mm,
             "noise_mm": fit.noise_mm, "correspondences": fit.correspondences, "fitted_points": fit.fitted_points,
             "last_step_mm": fit.last_step_mm, "rank": prior.rank, "variance_kept": prior.variance_fraction,
-            "prior": asdict(options.prior), "fit": asdict(options.prior_fit),
+            "prior": asdict(options.prior), "fit": asdict(fit_options), "fine_regions": list(options.prior_fine_regions),
+            "scan_edge_mm": scan_edge_mm,
             "landmark_sd_mm": options.prior_landmark_sd_mm, "eye_margin_mm": options.prior_eye_margin_mm,
             "data_vertices": int(data_vertices.size),
             "detail_nicp": None if detail is None else {"steps": detail.steps,

@@ -67,6 +67,10 @@ def test_demo_with_the_menpo3d_template(tmp_path, monkeypatch, capsys):
     # the side-by-side table ends with the rankings on both benchmarks and a verdict
     assert "== ranking of the methods, best first" in printed and "verdict: the built benchmark ranks" in printed
     assert len(re.findall(r"^ +truth: ", printed, flags=re.M)) == 5  # four regions and "all"
+    # the default template's built benchmark measures what the truth measures (BENCHMARKS.md "The
+    # demo's table": 0 of 20 on three subjects; 3 of 20, all the mouth, before its fine sampling)
+    verdict = re.search(r"^verdict: .*", printed, flags=re.M).group(0)
+    assert verdict.endswith("in every region; 0 of 20 means outside max(10 %, 0.05 mm)"), verdict
     bench = out / "benchmark"
     subjects = json.loads((bench / "subjects.json").read_text())["subjects"]
     assert [Path(r["scan"]).name for r in subjects] == ["subject_01.obj", "zz_james.obj"]

@@ -148,6 +148,9 @@ class DeformationPrior:
 @dataclass(frozen=True)
 class FitOptions:
     sample_spacing_mm: float = 3.0  # the fitted template vertices, one per grid cell of this size
+    # ... and this finer one among fit_surface's fine_vertices (the mouth: at 3 mm the lips are too few
+    # samples to say where the mouth corners are; BENCHMARKS.md "The demo's table")
+    fine_spacing_mm: float = 2.0
     iterations: int = 16  # on a real scan the fit still slides after 8 steps, and for the better (james: 2.1 -> 1.9 mm)
     tolerance_mm: float = 0.01  # stop when the fitted points moved less than this in a step (RMS)
     noise_mm: float = 0.05  # the smallest residual scale (a scanner's noise); the fit estimates its own above it
@@ -161,7 +164,7 @@ class FitOptions:
     def check(self) -> FitOptions:
         from .guard import check_number
 
-        for name in ("sample_spacing_mm", "noise_mm", "reject_distance_mm", "huber", "landmark_sd_mm", "init_sd_mm"):
+        for name in ("sample_spacing_mm", "fine_spacing_mm", "noise_mm", "reject_distance_mm", "huber", "landmark_sd_mm", "init_sd_mm"):
             check_number(getattr(self, name), name, minimum=0.0, min_open=True)
         check_number(self.iterations, "iterations", minimum=1, maximum=1000, integer=True)
         check_number(self.refactor_every, "refactor_every", minimum=1, integer=True)
@@ -212,12 +215,14 @@ def _interpolated_normals(vertex_normals_: np.ndarray, faces: np.ndarray, points
 def fit_surface(prior: DeformationPrior, faces: np.ndarray, init_vertices: np.ndarray, fit_vertices: np.ndarray,
                 target: SurfaceQuery, target_normals: np.ndarray, target_boundary_faces: np.ndarray,
                 mm_per_unit: float, options: FitOptions = FitOptions(), *, landmark_rows: np.ndarray | None = None,
-                landmark_targets: np.ndarray | None = None, flip_normals: bool = False) -> SurfaceFit:
+                landmark_targets: np.ndarray | None = None, flip_normals: bool = False,
+                fine_vertices: np.ndarray | None = None) -> SurfaceFit:
     """Fit the template (``faces``, the prior's vertices) onto ``target`` under ``prior``.
 
     Positions (``init_vertices``, the target, ``landmark_targets``) are in one frame whose unit is
     ``mm_per_unit`` millimetres. ``fit_vertices`` are the template vertices with a data term (the
-    facial region; one per grid cell of ``options.sample_spacing_mm`` is used). ``target_normals``
+    facial region; one per grid cell of ``options.sample_spacing_mm`` is used, and of
+    ``options.fine_spacing_mm`` among those also in ``fine_vertices``). ``target_normals``
     are the target's vertex normals, ``target_boundary_faces`` its triangles on a hole or its rim
     (a closest point there is no correspondence). ``landmark_rows`` (design rows of template
     points, :meth:`DeformationPrior.point_rows`) with their ``landmark_targets`` add a landmark
@@ -226,7 +231,12 @@ def fit_surface(prior: DeformationPrior, faces: np.ndarray, init_vertices: np.nd
     mm = float(mm_per_unit)
     faces = np.asarray(faces, dtype=np.int64)
     fit_vertices = np.asarray(fit_vertices, dtype=np.int64)
-    fit_vertices = fit_vertices[grid_sample(prior.rest_mm[fit_vertices], options.sample_spacing_mm)]
+    fine = np.zeros(prior.rest_mm.shape[0], dtype=bool)
+    if fine_vertices is not None:
+        fine[np.asarray(fine_vertices, dtype=np.int64)] = True
+    coarse, fine = fit_vertices[~fine[fit_vertices]], fit_vertices[fine[fit_vertices]]
+    fit_vertices = np.sort(np.concatenate([coarse[grid_sample(prior.rest_mm[coarse], options.sample_spacing_mm)],
+                                           fine[grid_sample(prior.rest_mm[fine], options.fine_spacing_mm)]]))
     B = prior.rows(fit_vertices)  # (m, nb)
     all_rows = prior.rows(np.arange(prior.rest_mm.shape[0]))
     nb = B.shape[1]
