@@ -180,6 +180,14 @@ def prior_data_vertices(template: Mesh, facial_faces: np.ndarray, masks, templat
     return fv[d * template_mm_per_unit > eye_margin_mm]
 
 
+def fine_spacing(scan_edge_mm: float, fit: FitOptions) -> float:
+    """The shape-prior fit's spacing in ``prior_fine_regions`` on a scan whose triangles' median edge
+    is ``scan_edge_mm``: ``fit.fine_spacing_mm``, but no finer than the scan (finer than its triangles
+    the samples add no information and outweigh the prior: on james, 4.4 mm triangles, the shaded
+    build's mouth went 1.81 -> 2.58 mm at 2 mm) and no coarser than ``fit.sample_spacing_mm``."""
+    return float(min(max(scan_edge_mm, fit.fine_spacing_mm), fit.sample_spacing_mm))
+
+
 def _median_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The median length of the triangles' edges (each edge once per triangle side)."""
     v = vertices[faces]
@@ -487,11 +495,8 @@ def wrap(scan: Mesh, template: Mesh, template_keypoint_def, template_keypoints: 
             landmark_rows, landmark_targets = prior.rows(lmk_vertices), lm
             fit_options = replace(fit_options, landmark_sd_mm=options.prior_landmark_sd_mm)
         data_vertices = prior_data_vertices(template, facial_faces, masks, template_mm, options.prior_eye_margin_mm)
-        # the fine sampling only as fine as the scan: finer than its triangles it adds no information
-        # and outweighs the prior (james, 4.4 mm triangles: shaded mouth 1.81 -> 2.58 mm at 2 mm)
         scan_edge_mm = _median_edge(sv, scan.faces) * mm
-        fit_options = replace(fit_options, fine_spacing_mm=float(np.clip(scan_edge_mm, fit_options.fine_spacing_mm,
-                                                                          fit_options.sample_spacing_mm)))
+        fit_options = replace(fit_options, fine_spacing_mm=fine_spacing(scan_edge_mm, fit_options))
         fit = fit_surface(prior, template.faces, res.vertices, data_vertices, target.query,
                           vertex_normals(sv, scan.faces), target.boundary_face, mm, fit_options,
                           landmark_rows=landmark_rows, landmark_targets=landmark_targets, flip_normals=flipped,

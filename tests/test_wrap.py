@@ -336,3 +336,22 @@ def test_cli_wrap_and_masks(small_bench, tmp_path, capsys):
     assert code == 0
     assert sorted(p.name for p in (tmp_path / "layout/REALY_scan_region/1").glob("*.obj")) == \
         ["cheek.obj", "forehead.obj", "mouth.obj", "nose.obj"]
+
+
+def test_the_mouth_is_sampled_finer_but_no_finer_than_the_scan():
+    """The shape-prior fit samples the template's mouth region every 2 mm (3 mm elsewhere), and on a
+    scan with coarser triangles at their size, up to the 3 mm of the rest (BENCHMARKS.md "The demo's
+    table": the demo's menpo3d benchmark 3 -> 0 of 20 means outside the bound)."""
+    from realy_build.core.shape_prior import FitOptions, grid_sample
+    from realy_build.wrap import fine_spacing
+
+    fit = FitOptions()
+    assert (fit.sample_spacing_mm, fit.fine_spacing_mm) == (3.0, 2.0)
+    assert WrapOptions().prior_fine_regions == ("mouth",)
+    # the synthetic scans (0.86-1.3 mm triangles), a scan between, james (4.4 mm)
+    assert [fine_spacing(e, fit) for e in (0.86, 1.3, 2.5, 4.4)] == [2.0, 2.0, 2.5, 3.0]
+    # at 2 mm a surface gets (3/2)^2 as many samples as at 3 mm
+    g = np.stack(np.meshgrid(np.arange(0, 60, 0.25), np.arange(0, 60, 0.25)), -1).reshape(-1, 2)
+    pts = np.column_stack([g, np.zeros(len(g))])
+    ratio = grid_sample(pts, 2.0).size / grid_sample(pts, 3.0).size
+    assert 2.2 < ratio < 2.3
