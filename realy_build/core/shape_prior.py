@@ -164,7 +164,8 @@ class FitOptions:
     def check(self) -> FitOptions:
         from .guard import check_number
 
-        for name in ("sample_spacing_mm", "fine_spacing_mm", "noise_mm", "reject_distance_mm", "huber", "landmark_sd_mm", "init_sd_mm"):
+        for name in ("sample_spacing_mm", "fine_spacing_mm", "noise_mm", "reject_distance_mm", "huber",
+                     "landmark_sd_mm", "init_sd_mm"):
             check_number(getattr(self, name), name, minimum=0.0, min_open=True)
         check_number(self.iterations, "iterations", minimum=1, maximum=1000, integer=True)
         check_number(self.refactor_every, "refactor_every", minimum=1, integer=True)
