@@ -21,7 +21,12 @@ Real part (--james): menpo3d's textured head scan james in a seeded random pose,
 and --shaded (an untextured real scan); its first 68 keypoints against james.ljson's ground-truth
 landmarks: median and worst per group (brows, nose base, eyes, mouth; the jaw and the nose ridge
 left out of the overall median, as annotation conventions differ most there), and the seven gICP
-keypoints, before and after.
+keypoints, before and after. Beside that point-to-point median, the same with the points inside a
+contour treated as sliding semi-landmarks (Bookstein 1997; as in geometric morphometrics): each
+brow, the nose base, each eye and each lip contour is the annotation's polyline, and a point on it
+that no geometry fixes counts by its distance to that polyline. The corners, the ends and the
+midline points (``FIXED``) still count point to point. It separates "found the contour" from "spaced
+along it as this annotator spaced it".
 
 --ablation N: on the first N subjects also the steps between (``ABLATION``): issue 16's wrap with
 the exact landmarks, with landmark-free NICP stages added, the shape prior without its 6 mm scale,
@@ -29,7 +34,7 @@ with the landmarks at 2 mm, without the eye margin.
 
 Usage:
   .venv/bin/python benchmarks/keypoint_accuracy.py [--subjects 8] [--seed 1] [--density 2] [--james]
-      [--ablation N] [--work /tmp/realy_keypoint_accuracy] [--out results.json]
+      [--ablation N] [--james-only] [--work /tmp/realy_keypoint_accuracy] [--out results.json]
 """
 
 from __future__ import annotations
@@ -56,6 +61,28 @@ MENPO = ROOT.parent / "shared" / "anchors" / "menpo3d_data"
 GROUPS = {"brows": range(17, 27), "nose base": range(31, 36), "eyes": range(36, 48), "mouth": range(48, 68)}
 GICP = (36, 39, 42, 45, 33, 48, 54)
 REAL_KEPT = [i for i in range(68) if i not in range(0, 17) and i not in range(27, 31)]  # no jaw, no nose ridge
+#: the annotation's contours (iBUG-68 indices, closed or open) and the points on them the geometry fixes
+CONTOURS = ((range(17, 22), False), (range(22, 27), False), (range(31, 36), False), (range(36, 42), True),
+            (range(42, 48), True), (range(48, 60), True), (range(60, 68), True))
+FIXED = (17, 21, 22, 26, 31, 33, 35, 36, 39, 42, 45, 48, 51, 54, 57, 60, 62, 64, 66)
+
+
+def semi_landmark_distances(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per iBUG-68 point: the distance to ``truth``'s contour polyline for the points inside a
+    contour (``CONTOURS``), to ``truth``'s point for the ``FIXED`` ones and the rest."""
+    out = np.linalg.norm(estimate - truth, axis=1)
+    for idx, closed in CONTOURS:
+        idx = list(idx)
+        a = truth[idx]
+        b = np.roll(a, -1, axis=0) if closed else a[1:]
+        a = a if closed else a[:-1]
+        ab = b - a
+        for k in idx:
+            if k in FIXED:
+                continue
+            t = np.clip(np.einsum("sd,sd->s", estimate[k] - a, ab) / np.einsum("sd,sd->s", ab, ab), 0.0, 1.0)
+            out[k] = float(np.min(np.linalg.norm(estimate[k] - (a + t[:, None] * ab), axis=1)))
+    return out
 OVER_MM = 0.5
 
 
@@ -241,9 +268,13 @@ def james(work: Path, seed: int) -> dict:
         worker_state().template(options)
         for when, kp in (("before", rewrap(options, "1", "before")),
                          ("after", read_points(bench / "REALY_HIFI3D_keypoints" / "1.obj"))):
-            d = np.linalg.norm(to_raw(kp, al)[:68] - gt_raw, axis=1) / applied.scale  # raw units -> mm
+            est = to_raw(kp, al)[:68]
+            d = np.linalg.norm(est - gt_raw, axis=1) / applied.scale  # raw units -> mm
+            semi = semi_landmark_distances(est, gt_raw) / applied.scale
             out[f"{kind} {when}"] = {
                 "median_mm (no jaw, no nose ridge)": float(np.median(d[REAL_KEPT])),
+                "semi_landmark_median_mm": float(np.median(semi[REAL_KEPT])),
+                "fixed_points_median_mm": float(np.median(d[list(FIXED)])),
                 **{g: {"median_mm": float(np.median(d[list(r)])), "worst_mm": float(d[list(r)].max()),
                        "worst_keypoint": int(list(r)[int(np.argmax(d[list(r)]))])} for g, r in GROUPS.items()},
                 "gicp_mm": {str(k): float(d[k]) for k in GICP}}
@@ -258,16 +289,31 @@ def main() -> int:
     p.add_argument("--james", action="store_true", help="also the real scan james, textured and shaded")
     p.add_argument("--ablation", type=int, default=0, metavar="N",
                    help="also the wrap's steps from issue 16's to the shipped one, on the first N subjects")
+    p.add_argument("--james-only", action="store_true", help="only the real scan james (no synthetic part)")
     p.add_argument("--work", type=Path, default=Path("/tmp/realy_keypoint_accuracy"))
     p.add_argument("--out", type=Path)
     args = p.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    result = {"machine": machine_info(("numpy", "scipy", "bpy", "mediapipe")), "synthetic": synthetic(args, args.work)}
-    if args.james:
+    result = {"machine": machine_info(("numpy", "scipy", "bpy", "mediapipe"))}
+    if not args.james_only:
+        result["synthetic"] = synthetic(args, args.work)
+    if args.james or args.james_only:
         result["james"] = james(args.work, args.seed)
     result["seconds"] = round(time.perf_counter() - t0, 1)
-    syn = result["synthetic"]
+    if "synthetic" in result:
+        print_synthetic(result["synthetic"])
+    for name, r in result.get("james", {}).items():
+        groups = ", ".join(f"{g} {r[g]['median_mm']:.2f}/{r[g]['worst_mm']:.2f}" for g in GROUPS)
+        gicp = " ".join(f"{k}:{v:.1f}" for k, v in r["gicp_mm"].items())
+        print(f"james {name}: median {r['median_mm (no jaw, no nose ridge)']:.2f} mm (semi-landmarks "
+              f"{r['semi_landmark_median_mm']:.2f}, the fixed points {r['fixed_points_median_mm']:.2f}); "
+              f"median/worst {groups}; gICP {gicp}")
+    write_results(args.out, result)
+    return 0
+
+
+def print_synthetic(syn: dict) -> None:
     print(f"\nSynthetic raw scans ({syn['subjects']} subjects, density {syn['density']}, seed {syn['seed']}): the 52 "
           "evaluated keypoints in the raw frame, mm")
     print("| wrap | median | p95 | max | median per subject |\n|---|---:|---:|---:|---|")
@@ -287,13 +333,6 @@ def main() -> int:
           f"{OVER_MM} mm ({u['of_them_listed']} of the {u['keypoints_above']} keypoints above it); "
           f"{u['listed_per_subject']:.1f} listed per subject; RMS uncertainty {u['rms_uncertainty_mm']:.3f} mm, "
           f"RMS error {u['rms_error_mm']:.3f} mm")
-    for name, r in result.get("james", {}).items():
-        groups = ", ".join(f"{g} {r[g]['median_mm']:.2f}/{r[g]['worst_mm']:.2f}" for g in GROUPS)
-        gicp = " ".join(f"{k}:{v:.1f}" for k, v in r["gicp_mm"].items())
-        print(f"james {name}: median {r['median_mm (no jaw, no nose ridge)']:.2f} mm; median/worst {groups}; "
-              f"gICP {gicp}")
-    write_results(args.out, result)
-    return 0
 
 
 if __name__ == "__main__":
