@@ -65,6 +65,7 @@ REAL_KEPT = [i for i in range(68) if i not in range(0, 17) and i not in range(27
 CONTOURS = ((range(17, 22), False), (range(22, 27), False), (range(31, 36), False), (range(36, 42), True),
             (range(42, 48), True), (range(48, 60), True), (range(60, 68), True))
 FIXED = (17, 21, 22, 26, 31, 33, 35, 36, 39, 42, 45, 48, 51, 54, 57, 60, 62, 64, 66)
+OVER_MM = 0.5
 
 
 def semi_landmark_distances(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -83,7 +84,6 @@ def semi_landmark_distances(estimate: np.ndarray, truth: np.ndarray) -> np.ndarr
             t = np.clip(np.einsum("sd,sd->s", estimate[k] - a, ab) / np.einsum("sd,sd->s", ab, ab), 0.0, 1.0)
             out[k] = float(np.min(np.linalg.norm(estimate[k] - (a + t[:, None] * ab), axis=1)))
     return out
-OVER_MM = 0.5
 
 
 def _run(cmd: list[str]) -> None:

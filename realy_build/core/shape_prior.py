@@ -232,10 +232,10 @@ def fit_surface(prior: DeformationPrior, faces: np.ndarray, init_vertices: np.nd
     mm = float(mm_per_unit)
     faces = np.asarray(faces, dtype=np.int64)
     fit_vertices = np.asarray(fit_vertices, dtype=np.int64)
-    fine = np.zeros(prior.rest_mm.shape[0], dtype=bool)
+    is_fine = np.zeros(prior.rest_mm.shape[0], dtype=bool)
     if fine_vertices is not None:
-        fine[np.asarray(fine_vertices, dtype=np.int64)] = True
-    coarse, fine = fit_vertices[~fine[fit_vertices]], fit_vertices[fine[fit_vertices]]
+        is_fine[np.asarray(fine_vertices, dtype=np.int64)] = True
+    coarse, fine = fit_vertices[~is_fine[fit_vertices]], fit_vertices[is_fine[fit_vertices]]
     fit_vertices = np.sort(np.concatenate([coarse[grid_sample(prior.rest_mm[coarse], options.sample_spacing_mm)],
                                            fine[grid_sample(prior.rest_mm[fine], options.fine_spacing_mm)]]))
     B = prior.rows(fit_vertices)  # (m, nb)
